@@ -62,8 +62,9 @@ def _build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="fit the hand model to a depth sequence (CONTRACT.md outputs)")
     f.add_argument("seq", type=Path, help="a sequence folder (CONTRACT.md)")
     f.add_argument("--out", required=True, type=Path, help="the fit folder to write")
-    f.add_argument("--method", default="correspondence", help="correspondence (the paper's lifted LM)")
-    f.add_argument("--config", type=Path, default=None, help="a TOML file of settings ([data], [init], [correspondence])")
+    f.add_argument("--method", default="correspondence", choices=("correspondence", "render", "both"),
+                   help="correspondence (the paper's lifted LM), render (render-and-compare from the automatic initialisation) or both (the first refined by the second)")
+    f.add_argument("--config", type=Path, default=None, help="a TOML file of settings ([data], [init], [correspondence], [render])")
     f.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting, e.g. correspondence.energy.sigma_x=0.25 (repeatable)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -88,6 +88,41 @@ class ADDepth(NamedTuple):
     normal: Any  # mi.Vector3f unit normal facing the camera; carries AD
 
 
+@dataclass(frozen=True)
+class VertexJacobian:
+    """Per-ray depth derivatives of one mesh, compact (only rays that hit it), numpy.
+
+    Attributes:
+        ray: (n,) int64 flat ray index into the (H', W') image, row-major.
+        depth: (n,) z-depth, metres.
+        triangle: (n,) face index within the mesh.
+        vertex_ids: (n, 3) the face's vertex indices, face order.
+        bary: (n, 3) barycentric weights of those vertices at the hit point.
+        normal: (n, 3) unit normal facing the camera.
+        d_vertices: (n, 3, 3) ``[n, k, :] = d depth_n / d p_k`` (metres per metre).
+        n_rays: H' * W'.
+    """
+
+    ray: np.ndarray
+    depth: np.ndarray
+    triangle: np.ndarray
+    vertex_ids: np.ndarray
+    bary: np.ndarray
+    normal: np.ndarray
+    d_vertices: np.ndarray
+    n_rays: int = 0
+
+    @staticmethod
+    def empty() -> "VertexJacobian":
+        z = np.zeros(0, dtype=np.int64)
+        f = np.zeros((0, 3))
+        return VertexJacobian(z, np.zeros(0), z, np.zeros((0, 3), np.int64), f, f,
+                              np.zeros((0, 3, 3)))
+
+    def __len__(self) -> int:
+        return len(self.ray)
+
+
 @dataclass
 class _MeshEntry:
     vertices: np.ndarray  # (V, 3) float64
@@ -311,6 +346,61 @@ class DepthRenderer:
         local_tri = dr.select(ok, local_tri, -1)
         return ADDepth(depth, ok, mesh_id, local_tri, bary, normal)
 
+    def vertex_jacobian(self, name: str) -> VertexJacobian:
+        """Depth of the rays that hit mesh ``name`` and its derivatives (numpy, compact).
+
+        The derivative of ray n's z-depth with respect to the three vertices of the
+        triangle it hit, ``d z_n / d p_k`` (k = 0, 1, 2), comes from Dr.Jit reverse-mode
+        AD through the Moeller-Trumbore re-intersection: the three vertices are
+        gathered per ray and made AD leaves, so one backward pass over ``sum_n z_n``
+        gives every ray's own 3 x 3 block (each ray's depth depends only on its own
+        gathered vertices).  Analytically the block is ``b_k n / (n . d)`` (plane
+        through the hit point, barycentrics held fixed); tests check both and finite
+        differences.  Visibility (which triangle) is that of the last rebuild.
+
+        Returns:
+            :class:`VertexJacobian` with one row per ray that hit ``name``.
+        """
+        mi, dr = self._mi, self._dr
+        if self._topology_dirty:
+            self.rebuild()
+        k = self.mesh_id(name)
+        lo, hi = int(self._foff[k]), int(self._foff[k + 1])
+        n_rays = self.shape[0] * self.shape[1]
+        if self._scene is None or hi == lo:
+            return VertexJacobian.empty()
+        with dr.suspend_grad():
+            pi = self._scene.ray_intersect_preliminary(self._ray, coherent=True)
+            prim = mi.Int32(pi.prim_index)
+            lo_d = dr.opaque(mi.Int32, lo)
+            act = pi.is_valid() & (prim >= lo_d) & (prim < dr.opaque(mi.Int32, hi))
+            ray = dr.compress(act)  # UInt32 indices of the rays that hit this mesh
+        if dr.width(ray) == 0:
+            return VertexJacobian.empty()
+        tri = mi.UInt32(dr.gather(mi.Int32, prim, ray) - lo_d)
+        faces = self._faces_local[name]
+        pos = self._pos_dr[name]
+        idx = [dr.gather(mi.UInt32, faces, tri * 3 + c) for c in range(3)]
+        d = dr.gather(mi.Vector3f, self._dir, ray)
+        ps = [mi.Point3f(dr.detach(dr.gather(mi.Point3f, pos, i))) for i in idx]
+        for p in ps:
+            dr.enable_grad(p)
+        t, bary, normal = _moller_trumbore(mi, dr, d, *ps)
+        dr.backward(t)
+        grads = [dr.grad(p) for p in ps]
+        t, bary, normal = dr.detach(t), dr.detach(bary), dr.detach(normal)
+        dr.eval(t, bary, normal, ray, tri, *idx, *grads)
+        ok = np.isfinite(t.numpy()) & (t.numpy() > 0)
+        def v3(a):
+            return _as_n3(np.asarray(a.numpy(), dtype=np.float64))[ok]
+        g = np.stack([v3(x) for x in grads], axis=1)  # (n, 3 vertices, 3 coords)
+        return VertexJacobian(
+            ray=np.asarray(ray.numpy(), dtype=np.int64)[ok],
+            depth=np.asarray(t.numpy(), dtype=np.float64)[ok],
+            triangle=np.asarray(tri.numpy(), dtype=np.int64)[ok],
+            vertex_ids=np.stack([np.asarray(i.numpy(), dtype=np.int64)[ok] for i in idx], axis=1),
+            bary=v3(bary), normal=v3(normal), d_vertices=g, n_rays=n_rays)
+
     def render(self) -> DepthRender:
         """Render the stored meshes (no AD) into numpy arrays, see :class:`DepthRender`."""
         dr = self._dr
@@ -329,6 +419,11 @@ class DepthRenderer:
         bary = _to_hw3(bary, h, w)
         normal = _to_hw3(normal, h, w)
         return DepthRender(depth, mask, mesh_id, tri, bary, normal, self.names, self.stride)
+
+
+def _as_n3(a: np.ndarray) -> np.ndarray:
+    # Dr.Jit's Vector3f.numpy() is (3, N) in Dr.Jit 1.x.
+    return np.ascontiguousarray(a.T if a.ndim == 2 and a.shape[0] == 3 else a.reshape(-1, 3))
 
 
 def _to_hw3(a: np.ndarray, h: int, w: int) -> np.ndarray:

@@ -1,0 +1,115 @@
+"""Render-and-compare refinement: Levenberg-Marquardt on rendered depth.
+
+The energy is :mod:`ahs.fit.render_energy` (depth, points and silhouette terms plus the
+correspondence fitter's priors).  The optimiser is the project's sparse
+Levenberg-Marquardt (:func:`ahs.fit.lm.levenberg_marquardt`), because the residual
+Jacobian is at hand: Dr.Jit gives each ray's derivative with respect to the vertices
+of the triangle it hit, and the chain through the tessellation W and the skinning is
+assembled in closed form.  Gauss-Newton steps converge in tens of iterations where
+first-order methods (Adam) needed hundreds of renders per frame in our trials and
+stalled on the stiff ARAP core term.
+
+Visibility changes between iterations: every evaluation (trial steps included)
+rebuilds the BVH of the frame it renders, so the step is accepted on the true energy
+with the new visibility; an evaluation of an unchanged state reuses the last render.
+
+Unknowns: the core mesh, kappa (scale and bone lengths) and every frame's pose
+(``unknowns`` selects a subset); instance meshes keep their rest-pose offsets from the
+start (the correspondence fit's, or none).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from ahs.fit.data import keyframe_gaps
+from ahs.fit.lm import LMConfig, levenberg_marquardt
+from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
+from ahs.fit.types import FitData, FitOutcome, FitParams
+
+__all__ = ["RenderConfig", "RenderFitter"]
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Settings of the render-and-compare refinement (TOML section ``[render]``).
+
+    Attributes:
+        iterations: LM trial steps.
+        time_budget_s: wall-clock budget of the LM loop (0 = none).
+        unknowns: which blocks move: any of "core", "kappa", "theta".
+        mu0: initial LM damping (relative to diag(J^T J)).
+        ftol: stop when an accepted step lowers the energy by less than ftol * E.
+        energy: the energy (:class:`ahs.fit.render_energy.RenderEnergyConfig`,
+            TOML ``[render.energy]`` and ``[render.energy.energy]`` for the priors).
+    """
+
+    iterations: int = 25
+    time_budget_s: float = 0.0
+    unknowns: tuple[str, ...] = ("core", "kappa", "theta")
+    mu0: float = 1e-3
+    ftol: float = 1e-5
+    energy: RenderEnergyConfig = field(default_factory=RenderEnergyConfig)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.iterations <= 10000:
+            raise ValueError(f"iterations must be 0..10000, got {self.iterations}")
+        bad = set(self.unknowns) - {"core", "kappa", "theta"}
+        if bad or not self.unknowns:
+            raise ValueError(f"unknowns must be a non-empty subset of core, kappa, theta; got {list(self.unknowns)}")
+        if not self.time_budget_s >= 0 or not self.mu0 > 0 or not self.ftol >= 0:
+            raise ValueError("time_budget_s and ftol must be >= 0, mu0 > 0")
+
+
+class RenderFitter:
+    """The render-and-compare fitter (the :class:`ahs.fit.types.Fitter` shape).
+
+    Args:
+        config: :class:`RenderConfig`.
+        callback: called with each LM history entry (e.g. :func:`ahs.fit.lm.print_progress`).
+    """
+
+    name = "render"
+
+    def __init__(self, config: RenderConfig = RenderConfig(), callback: Callable[[dict], None] | None = None):
+        self.config = config
+        self.callback = callback
+
+    def problem(self, model: Any, data: FitData, init: FitParams) -> RenderProblem:
+        """The :class:`RenderProblem` this fitter minimises."""
+        cfg = self.config
+        return RenderProblem(model, data, init, cfg.energy, active=tuple(cfg.unknowns),
+                             frame_gaps=keyframe_gaps(data.stems))
+
+    def fit(self, model: Any, data: FitData, init: FitParams) -> FitOutcome:
+        """Refine ``init`` against the depth maps of ``data``."""
+        from ahs.config import to_dict
+
+        cfg = self.config
+        t0 = time.perf_counter()
+        prob = self.problem(model, data, init)
+        state = prob.initial_state(init)
+        t1 = time.perf_counter()
+        ev0 = prob.evaluate(state, False)
+        lm_cfg = LMConfig(max_iterations=cfg.iterations, mu0=cfg.mu0, ftol=cfg.ftol,
+                          time_budget_s=cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf"))
+        res = levenberg_marquardt(prob.evaluate, prob.retract, state, lm_cfg, callback=self.callback,
+                                  extra={"stage": "render"})
+        t2 = time.perf_counter()
+        ev = prob.evaluate(res.state, False)
+        params = prob.params(res.state)
+        energies = {**ev["terms"], "total": ev["energy"]}
+        timings = {"render_setup_s": t1 - t0, "render_lm_s": t2 - t1,
+                   "render_evaluate_s": res.timings.get("evaluate", 0.0),
+                   "render_solve_s": res.timings.get("solve", 0.0)}
+        extra = {"render": {"start_energy": ev0["energy"], "start_terms": ev0["terms"],
+                            "iterations": res.iterations, "accepted": res.n_accepted,
+                            "stopped": res.reason, "pixels": ev["stats"],
+                            "resolution": list(prob.renderer.shape),
+                            "triangles": int(len(prob.tess.triangles))}}
+        return FitOutcome(method="render", params=params, energies=energies, history=res.history,
+                          timings=timings, config={"render": to_dict(cfg)}, extra=extra)

@@ -1,0 +1,166 @@
+"""Render-and-compare energy: Dr.Jit per-ray derivatives and the whole Jacobian against
+finite differences, and the terms' behaviour at the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ahs.fit.data import prepare_data
+from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, padded_rows
+from ahs.fit.types import FitParams
+from ahs.model.hand import load_hand
+from ahs.sensor.camera import ray_directions
+from ahs.sensor.render import DepthRenderer
+from ahs.sensor.simulate import SimulationSpec, simulate_sequence
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """Two noiseless simulated frames, the true parameters and a perturbed start."""
+    out = tmp_path_factory.mktemp("render") / "seq"
+    gt = simulate_sequence(out, SimulationSpec(subject_seed=4, motion_seed=2, frames=2, noise="none",
+                                               frame_step=4), quiet=True)
+    data = prepare_data(out, n_points=300)
+    model = load_hand("left")
+    kappa = np.asarray(gt["kappa"])
+    theta = np.asarray([f["theta"] for f in gt["frames"]])
+    core = model.rest_vertices(kappa).points
+    truth = FitParams(core, kappa, theta, np.zeros((2,) + core.shape))
+    rng = np.random.default_rng(7)
+    th = theta.copy()
+    th[:, 6:] += rng.normal(0, 0.03, th[:, 6:].shape)
+    th[:, 3:6] += rng.normal(0, 0.003, th[:, 3:6].shape)
+    k2 = kappa * (1 + rng.normal(0, 0.01, kappa.shape))
+    start = FitParams(core + rng.normal(0, 5e-4, core.shape), k2, th, truth.instance)
+    return model, data, truth, start
+
+
+def test_padded_rows_reproduce_the_matrix(rng):
+    import scipy.sparse as sp
+
+    A = sp.random(30, 20, density=0.2, random_state=3, format="csr")
+    c, v = padded_rows(A)
+    x = rng.normal(size=20)
+    assert np.allclose(np.sum(v * x[c], axis=1), A @ x, atol=1e-14)
+
+
+def test_per_ray_vertex_derivatives_match_the_analytic_form_and_differences(case):
+    """Dr.Jit AD of each ray's depth w.r.t. its triangle's vertices: b_k n / (n . d),
+    and central differences of the re-rendered depth away from silhouettes."""
+    model, data, truth, _ = case
+    tess = model.tessellation(2)
+    q = tess.W @ model.pose(truth.theta[0], truth.kappa, truth.core).points
+    r = DepthRenderer(data.intrinsics, 4)
+    r.add_mesh("hand", q, tess.triangles)
+    vj = r.vertex_jacobian("hand")
+    assert len(vj) > 300
+    d = ray_directions(data.intrinsics, 4).reshape(-1, 3)[vj.ray]
+    analytic = vj.bary[:, :, None] * (vj.normal / np.sum(vj.normal * d, 1, keepdims=True))[:, None, :]
+    assert np.allclose(vj.d_vertices, analytic, rtol=0, atol=2e-4 * np.abs(analytic).max())
+    # The depth itself is the renderer's.
+    assert np.allclose(r.render().depth.ravel()[vj.ray], vj.depth, atol=1e-6)
+    # Finite differences along a random affine displacement of the whole mesh (float32
+    # depth: h = 0.05 mm), on rays that keep their triangle at both ends.
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=3) + (q - q.mean(0)) @ (10.0 * rng.normal(size=(3, 3)))
+    h = 5e-5
+    outs = []
+    for s in (+1, -1):
+        r.set_vertices("hand", q + s * h * v, rebuild=True)
+        outs.append(r.render())
+    r.set_vertices("hand", q, rebuild=True)
+    tri_p = outs[0].triangle.ravel()[vj.ray]
+    tri_m = outs[1].triangle.ravel()[vj.ray]
+    keep = (tri_p == vj.triangle) & (tri_m == vj.triangle)
+    assert keep.mean() > 0.9  # most rays are away from silhouettes and patch edges
+    fd = (outs[0].depth.ravel()[vj.ray] - outs[1].depth.ravel()[vj.ray]) / (2 * h)
+    ad = np.einsum("nkd,nkd->n", vj.d_vertices, v[vj.vertex_ids])
+    err = np.abs(fd - ad)[keep]
+    assert np.median(err) < 2e-3 * np.abs(ad[keep]).mean() + 1e-6
+    assert np.percentile(err, 95) < 2e-2 * np.abs(ad[keep]).mean() + 1e-5
+
+
+@pytest.fixture(scope="module")
+def problem(case):
+    model, data, _, start = case
+    cfg = RenderEnergyConfig(level=2)
+    return RenderProblem(model, data, start, cfg), start
+
+
+def _fd_check(prob, state, v, assignments, h=1e-4):
+    Ep = prob.evaluate(prob.retract(state, h * v), False, assignments)["energy"]
+    Em = prob.evaluate(prob.retract(state, -h * v), False, assignments)["energy"]
+    return (Ep - Em) / (2 * h)
+
+
+@pytest.mark.parametrize("block", ["theta", "kappa", "core", "all"])
+def test_energy_gradient_matches_finite_differences(problem, block):
+    """J^T r (Dr.Jit per-ray derivatives chained through W and LBS) against central
+    differences of the whole energy along random directions, with the assignment of
+    pixels to terms held fixed (visibility is piecewise constant)."""
+    prob, start = problem
+    state = prob.initial_state(start)
+    ev = prob.evaluate(state, True)
+    A = ev["assignments"]
+    assert ev["stats"]["n_depth"] > 300 and ev["stats"]["n_points"] > 0 and ev["stats"]["n_silhouette"] > 0
+    fixed = prob.evaluate(state, True, A)
+    assert abs(fixed["energy"] - ev["energy"]) < 1e-3 * ev["energy"]  # float32 depth vs float64
+    rng = np.random.default_rng({"theta": 1, "kappa": 2, "core": 3, "all": 4}[block])
+    lay = prob.layout
+    for _ in range(3):
+        v = np.zeros(lay.n)
+        sl = slice(0, lay.n) if block == "all" else slice(lay.offsets[block], lay.offsets[block] + lay.sizes[block])
+        v[sl] = rng.normal(size=sl.stop - sl.start)
+        v *= 1e-2 / np.linalg.norm(v) * np.sqrt(sl.stop - sl.start)
+        fd = _fd_check(prob, state, v, A)
+        exact = 2 * (fixed["J"].T @ fixed["r"]) @ v  # float64 depth derivatives
+        drjit = 2 * (ev["J"].T @ ev["r"]) @ v  # Dr.Jit AD (float32) depth derivatives
+        assert abs(exact - fd) <= 1e-4 * abs(fd) + 1e-6, (block, exact, fd)
+        assert abs(drjit - fd) <= 2e-3 * abs(fd) + 1e-4, (block, drjit, fd)
+
+
+def test_residual_jacobian_columns_match_differences(problem):
+    """Per-residual check (not only the energy): J v against differences of r, on the
+    render rows (the priors' rows re-solve their ARAP rotations, so only their energy
+    gradient is exact; tests/fit/test_energy.py checks them with rotations held)."""
+    prob, start = problem
+    state = prob.initial_state(start)
+    A = prob.evaluate(state, False)["assignments"]
+    ev = prob.evaluate(state, True, A)
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=prob.layout.n) * 1e-2
+    h = 1e-4
+    rp = prob.evaluate(prob.retract(state, h * v), False, A)["r"]
+    rm = prob.evaluate(prob.retract(state, -h * v), False, A)["r"]
+    n_render = len(ev["r"]) - len(prob.prior.evaluate(state, False)["r"])
+    fd = ((rp - rm) / (2 * h))[:n_render]
+    Jv = (ev["J"] @ v)[:n_render]
+    assert n_render > 1000
+    assert np.linalg.norm(Jv - fd) <= 1e-4 * np.linalg.norm(fd)
+
+
+def test_truth_has_small_data_terms_and_a_perturbation_raises_them(case):
+    model, data, truth, start = case
+    cfg = RenderEnergyConfig(level=3)
+    prob = RenderProblem(model, data, truth, cfg)
+    et = prob.evaluate(prob.initial_state(truth), False)
+    es = prob.evaluate(prob.initial_state(start), False)
+    for term in ("depth", "points", "silhouette"):
+        assert et["terms"][term] < es["terms"][term], term
+    # Noiseless data, true surface at the written density: depth residuals tiny, except
+    # where the true template core differs from the subject's (palm width, thickness).
+    n = et["stats"]["n_depth"]
+    assert et["terms"]["depth"] / n < 1.0
+
+
+def test_config_validates():
+    with pytest.raises(ValueError, match="stride"):
+        RenderEnergyConfig(stride=0)
+    with pytest.raises(ValueError, match="kernel"):
+        RenderEnergyConfig(kernel="huber")
+    with pytest.raises(ValueError, match="truncation"):
+        RenderEnergyConfig(truncation=0)
+    assert dataclasses.replace(RenderEnergyConfig(), stride=2).stride == 2
