@@ -77,6 +77,19 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting of the experiment (repeatable)")
 
+    b = sub.add_parser("bench", help="speed measurements")
+    bsub = b.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
+    br = bsub.add_parser("render", help="one render-and-compare frame-iteration against one BVH build")
+    br.add_argument("--sensor", default="sr300", help="sensor preset of the simulated frame (default sr300)")
+    br.add_argument("--level", type=int, default=3, help="tessellation level of the rendered surface (default 3)")
+    br.add_argument("--strides", type=int, nargs="+", default=[4, 1],
+                    help="render strides to measure (default 4 1: 160x120 and full resolution)")
+    br.add_argument("--repeats", type=int, default=20, help="timed repetitions (default 20)")
+    br.add_argument("--threads", type=int, default=None, help="Dr.Jit threads (default: all cores)")
+    br.add_argument("--jacobian", default="auto", choices=("auto", "explicit", "operator"),
+                    help="Jacobian form timed (default auto: what the fitter uses at that resolution)")
+    br.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+
     d = sub.add_parser("demo", help="the main job on the built-in template")
     d.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
     return p
@@ -163,6 +176,14 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo(args.out)
 
 
+def _bench_render(args: argparse.Namespace) -> int:
+    from ahs.bench import main_render
+
+    if args.repeats < 1 or any(k < 1 for k in args.strides) or not 1 <= args.level <= 8:
+        raise InputError("--repeats and --strides must be >= 1 and --level 1..8")
+    return main_render(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
@@ -174,8 +195,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("fit", None): _fit,
         ("run", None): _run,
         ("demo", None): _demo,
+        ("bench", "render"): _bench_render,
     }
-    key = (args.command, getattr(args, "model_command", None))
+    key = (args.command, getattr(args, "model_command", None) or getattr(args, "bench_command", None))
     try:
         return handlers[key](args)
     except InputError as exc:

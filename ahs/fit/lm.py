@@ -59,7 +59,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["LMConfig", "LMResult", "levenberg_marquardt", "solve_damped", "print_progress"]
+__all__ = ["LMConfig", "LMResult", "levenberg_marquardt", "solve_damped", "solve_damped_operator",
+           "print_progress"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,9 @@ class LMConfig:
             unknowns, else CG).
         cg_rtol, cg_maxiter: CG settings (an inexact, truncated-Newton step: LM's
             acceptance test guards it).
+        max_rejections: stop after this many consecutive rejected steps (0: never); for
+            energies that are only piecewise smooth (render-and-compare: visibility),
+            where rejections at growing damping mean the noise floor is reached.
     """
 
     max_iterations: int = 50
@@ -89,6 +93,7 @@ class LMConfig:
     auto_direct_max: int = 8000
     cg_rtol: float = 1e-3
     cg_maxiter: int = 500
+    max_rejections: int = 0
 
     def __post_init__(self) -> None:
         if self.linear_solver not in ("splu", "cg", "auto"):
@@ -231,6 +236,31 @@ def solve_damped(
     return np.concatenate([d1, d2.ravel()])
 
 
+def solve_damped_operator(J: spla.LinearOperator, g: np.ndarray, mu: float, D: np.ndarray,
+                          cfg: LMConfig, preconditioner: Callable[[float, np.ndarray], Any] | None = None
+                          ) -> np.ndarray:
+    """Matrix-free ``(J^T J + mu diag(D)) delta = -g`` by conjugate gradients.
+
+    ``J`` is a LinearOperator (products only) and ``D`` an estimate of diag(J^T J),
+    which also gives the Jacobi preconditioner ``1 / ((1 + mu) D)`` unless
+    ``preconditioner(mu, D)`` supplies a better one (e.g. block-Jacobi).  The step is
+    inexact (``cg_rtol``); LM's gain-ratio test guards it.
+    """
+    n = J.shape[1]
+
+    def normal(v):
+        return J.rmatvec(J.matvec(v)) + mu * D * v
+
+    A = spla.LinearOperator((n, n), matvec=normal, dtype=np.float64)
+    if preconditioner is not None:
+        Minv = preconditioner(mu, D)
+    else:
+        pre = 1.0 / ((1.0 + mu) * D)
+        Minv = spla.LinearOperator((n, n), matvec=lambda v: pre * v, dtype=np.float64)
+    x, _ = spla.cg(A, -g, rtol=cfg.cg_rtol, maxiter=cfg.cg_maxiter, M=Minv)
+    return x
+
+
 def levenberg_marquardt(
     evaluate: Callable[[Any, bool], dict],
     retract: Callable[[Any, np.ndarray], Any],
@@ -249,7 +279,10 @@ def levenberg_marquardt(
 
     Args:
         evaluate: ``(state, jacobian) -> dict`` with "r" (R,), optional "terms"
-            (name -> energy) and, when jacobian, "J" (csr (R, n)) and, when
+            (name -> energy) and, when jacobian, "J" (csr (R, n), or a
+            :class:`scipy.sparse.linalg.LinearOperator` together with "jtj_diag", an
+            estimate of diag(J^T J): the step is then solved matrix-free by CG,
+            :func:`solve_damped_operator`) and, when
             n_point_blocks > 0, "point_rows" (N, k) int.
         retract: ``(state, delta (n,)) -> state``.
         state: the start.
@@ -279,6 +312,7 @@ def levenberg_marquardt(
     mu, nu = config.mu0, 2.0
     reason = "max_iterations"
     n_acc = 0
+    n_rej = 0
     it = 0
     if not math.isfinite(E):
         raise FloatingPointError("the starting energy is not finite")
@@ -287,16 +321,23 @@ def levenberg_marquardt(
             reason, it = "time_budget", it - 1
             break
         J, r = ev["J"], ev["r"]
-        g = J.T @ r
+        matrix_free = isinstance(J, spla.LinearOperator)
+        g = J.rmatvec(r) if matrix_free else J.T @ r
         if np.max(np.abs(g), initial=0.0) < config.gtol:
             reason, it = "gradient", it - 1
             break
-        D = np.asarray(J.multiply(J).sum(axis=0)).ravel()
+        if matrix_free:
+            D = np.asarray(ev["jtj_diag"], dtype=np.float64).copy()
+        else:
+            D = np.asarray(J.multiply(J).sum(axis=0)).ravel()
         D = np.maximum(D, 1e-12 * max(D.max(initial=0.0), 1e-300))
         ts = time.perf_counter()
         try:
-            delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
-                                 precond_blocks)
+            if matrix_free:
+                delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
+            else:
+                delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
+                                     precond_blocks)
         except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             if isinstance(exc, ValueError) and "point" in str(exc):
                 raise
@@ -307,7 +348,7 @@ def levenberg_marquardt(
         if clip_step is not None and np.all(np.isfinite(delta)):
             delta = clip_step(delta)
         if np.all(np.isfinite(delta)):
-            Jd = J @ delta
+            Jd = J.matvec(delta) if matrix_free else J @ delta
             pred = -2.0 * float(delta @ g) - float(Jd @ Jd)
             ta = time.perf_counter()
             cand = retract(state, delta)
@@ -318,6 +359,7 @@ def levenberg_marquardt(
                 rho = (E - E_new) / pred
                 accepted = True
         step = float(np.linalg.norm(delta)) if np.all(np.isfinite(delta)) else math.inf
+        n_rej = 0 if accepted else n_rej + 1
         if accepted:
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
@@ -359,6 +401,9 @@ def levenberg_marquardt(
             break
         if mu > 1e16:
             reason = "damping"
+            break
+        if config.max_rejections and n_rej >= config.max_rejections:
+            reason = "rejections"
             break
     tim["total"] = time.perf_counter() - t0
     return LMResult(state, E, dict(ev.get("terms", {})), it, n_acc, reason, history, tim)

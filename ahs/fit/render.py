@@ -9,9 +9,15 @@ assembled in closed form.  Gauss-Newton steps converge in tens of iterations whe
 first-order methods (Adam) needed hundreds of renders per frame in our trials and
 stalled on the stiff ARAP core term.
 
-Visibility changes between iterations: every evaluation (trial steps included)
-rebuilds the BVH of the frame it renders, so the step is accepted on the true energy
-with the new visibility; an evaluation of an unchanged state reuses the last render.
+Visibility changes between iterations.  Each frame has its own Mitsuba scene; an
+evaluation (trial steps included) rebuilds a frame's BVH only when its surface moved
+by more than ``rebuild_px`` pixels in the image since the last rebuild (BVH builds
+are most of the cost on the CPU, FACTS.md); otherwise rays keep their triangles and
+the depth is recomputed exactly on the moved triangles.  Large early steps rebuild,
+the small steps of convergence mostly do not.  An evaluation of an unchanged state
+reuses the last render.  The Jacobian is explicit (csr, SuperLU steps) at the default
+stride and matrix-free (factored products, CG steps) at full resolution, where
+per-pixel Jacobian rows would cost more than the rendering.
 
 Unknowns: the core mesh, kappa (scale and bone lengths) and every frame's pose
 (``unknowns`` selects a subset); instance meshes keep their rest-pose offsets from the
@@ -31,7 +37,15 @@ from ahs.fit.lm import LMConfig, levenberg_marquardt
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
 from ahs.fit.types import FitData, FitOutcome, FitParams
 
-__all__ = ["RenderConfig", "RenderFitter"]
+__all__ = ["RenderConfig", "RenderFitter", "jacobian_mode"]
+
+
+def jacobian_mode(requested: str, prob: RenderProblem, max_rows: int = 3000) -> str:
+    """The Jacobian form for a problem: ``requested`` unless "auto" (see :class:`RenderConfig`)."""
+    if requested != "auto":
+        return requested
+    rows = max((int(t.hand.sum()) for t in prob.targets), default=0)
+    return "explicit" if rows <= max_rows else "operator"
 
 
 @dataclass(frozen=True)
@@ -40,22 +54,35 @@ class RenderConfig:
 
     Attributes:
         iterations: LM trial steps.
+        jacobian: "explicit" (csr Jacobian, SuperLU steps), "operator" (matrix-free
+            products, CG steps) or "auto": explicit while the rows of the largest
+            frame stay under ``explicit_max_rows``, the operator above (full
+            resolution), where forming per-pixel Jacobian rows would cost more than
+            rendering.
         time_budget_s: wall-clock budget of the LM loop (0 = none).
         unknowns: which blocks move: any of "core", "kappa", "theta".
         mu0: initial LM damping (relative to diag(J^T J)).
         ftol: stop when an accepted step lowers the energy by less than ftol * E.
+        max_rejections: stop after this many consecutive rejected steps (visibility
+            makes the energy piecewise smooth: near the optimum, steps keep failing at
+            ever larger damping).
         energy: the energy (:class:`ahs.fit.render_energy.RenderEnergyConfig`,
             TOML ``[render.energy]`` and ``[render.energy.energy]`` for the priors).
     """
 
     iterations: int = 25
+    jacobian: str = "auto"
+    explicit_max_rows: int = 3000
     time_budget_s: float = 0.0
     unknowns: tuple[str, ...] = ("core", "kappa", "theta")
     mu0: float = 1e-3
     ftol: float = 1e-5
+    max_rejections: int = 4
     energy: RenderEnergyConfig = field(default_factory=RenderEnergyConfig)
 
     def __post_init__(self) -> None:
+        if self.jacobian not in ("auto", "explicit", "operator"):
+            raise ValueError(f"jacobian must be auto, explicit or operator, got {self.jacobian!r}")
         if not 0 <= self.iterations <= 10000:
             raise ValueError(f"iterations must be 0..10000, got {self.iterations}")
         bad = set(self.unknowns) - {"core", "kappa", "theta"}
@@ -87,17 +114,36 @@ class RenderFitter:
 
     def fit(self, model: Any, data: FitData, init: FitParams) -> FitOutcome:
         """Refine ``init`` against the depth maps of ``data``."""
-        from ahs.config import to_dict
-
-        cfg = self.config
         t0 = time.perf_counter()
         prob = self.problem(model, data, init)
+        return self.fit_problem(prob, init, t0)
+
+    def fit_problem(self, prob: RenderProblem, init: FitParams, t0: float | None = None) -> FitOutcome:
+        """:meth:`fit` on a prepared :meth:`problem` (its counters then tell the cost)."""
+        from ahs.config import to_dict
+        from threadpoolctl import threadpool_limits
+
+        cfg = self.config
+        t0 = time.perf_counter() if t0 is None else t0
+        # One BLAS thread: OpenBLAS threads spin after each call and take the cores
+        # from Embree's BVH build (measured: a build 15 -> 30 ms on 2 cores).
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._fit(prob, init, t0, to_dict)
+
+    def _fit(self, prob: RenderProblem, init: FitParams, t0: float, to_dict) -> FitOutcome:
+        cfg = self.config
         state = prob.initial_state(init)
         t1 = time.perf_counter()
         ev0 = prob.evaluate(state, False)
         lm_cfg = LMConfig(max_iterations=cfg.iterations, mu0=cfg.mu0, ftol=cfg.ftol,
+                          max_rejections=cfg.max_rejections,
                           time_budget_s=cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf"))
-        res = levenberg_marquardt(prob.evaluate, prob.retract, state, lm_cfg, callback=self.callback,
+        mode = jacobian_mode(cfg.jacobian, prob, cfg.explicit_max_rows)
+
+        def evaluate(st, jac):
+            return prob.evaluate(st, mode if jac else False)
+
+        res = levenberg_marquardt(evaluate, prob.retract, state, lm_cfg, callback=self.callback,
                                   extra={"stage": "render"})
         t2 = time.perf_counter()
         ev = prob.evaluate(res.state, False)
@@ -108,8 +154,9 @@ class RenderFitter:
                    "render_solve_s": res.timings.get("solve", 0.0)}
         extra = {"render": {"start_energy": ev0["energy"], "start_terms": ev0["terms"],
                             "iterations": res.iterations, "accepted": res.n_accepted,
-                            "stopped": res.reason, "pixels": ev["stats"],
-                            "resolution": list(prob.renderer.shape),
+                            "stopped": res.reason, "pixels": ev["stats"], "jacobian": mode,
+                            "resolution": list(prob.renderer(0).shape),
+                            "renders": prob.counters["renders"], "bvh_rebuilds": prob.counters["rebuilds"],
                             "triangles": int(len(prob.tess.triangles))}}
         return FitOutcome(method="render", params=params, energies=energies, history=res.history,
                           timings=timings, config={"render": to_dict(cfg)}, extra=extra)

@@ -17,7 +17,11 @@ Terms
 Pixels are those of the (strided) image; ``H`` is the observed hand mask (segmented,
 valid depth, flying pixels removed), ``R`` the pixels whose ray hits the model.
 
-depth       ``R & H``: ``e = L (z_model - z_observed)`` (cm), robust kernel ``rho``
+depth       ``R & H``: ``e = L c (z_model - z_observed)`` (cm), c = ``|n . d|`` the
+            cosine between the observed surface normal and the ray: the depth
+            difference turned into a distance along the normal (point-to-plane), which
+            is what E_d2m measures, and which keeps grazing pixels (the noisiest, and
+            the ones whose depth jumps most for a small motion) from dominating.  Robust kernel ``rho``
             (Cauchy, width ``sigma_depth``, the supplement's sigma_x by default),
             *truncated*: ``rho(min(e^2, tau^2))``.  Past ``tau`` a pixel costs a
             constant and pulls nothing (the two surfaces are not the same surface
@@ -26,7 +30,9 @@ points      ``H & ~R`` (the rendering misses observed hand): the observed 3D poi
             against its closest point on the posed tessellated surface (3 residuals,
             cm, the same robust kernel, not truncated: a missed finger must pull).
 silhouette  ``R & ~H`` where the observed pixel is background (no depth, or farther
-            than ``z_model + tau``): the model point seen there, projected, against
+            than ``z_model + tau``) and more than ``silhouette_band`` pixels from the
+            observed hand (sensors drop and smear pixels along depth edges: pulling
+            the model into every hole shrinks it): the model point seen there, projected, against
             the nearest observed hand pixel (a distance transform of the observed
             silhouette at full resolution; 2 residuals in units of ``sigma_px``).
             Pixels where the sensor sees something near the model's depth that is
@@ -69,12 +75,15 @@ one small GEMM per frame instead of the (T, 3, n_pose) tessellation Jacobian.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
+from scipy.sparse.linalg import LinearOperator
 
 from ahs.fit import energy as en
 from ahs.fit.data import flying_pixels
@@ -83,11 +92,13 @@ from ahs.model import kinematics as kin
 from ahs.sensor.camera import Intrinsics, ray_directions
 
 __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem", "RENDER_TERMS",
-           "padded_rows"]
+           "padded_rows", "triangle_supports", "closest_points"]
 
 #: The render-and-compare data terms, in row order (priors follow, as in :data:`ahs.fit.energy.TERMS`).
 RENDER_TERMS = ("depth", "points", "silhouette")
 _PRIOR_TERMS = ("core", "skeleton", "l2", "prior", "motion", "scale")
+#: Rows of a frame used for its preconditioner block (rescaled to all rows).
+GRAM_ROWS = 250
 
 
 @dataclass(frozen=True)
@@ -99,10 +110,24 @@ class RenderEnergyConfig:
             rays for a 640x480 sensor.
         level: limit-surface samples per patch edge of the rendered tessellation
             (3: 13,896 triangles, the level the fit's surfaces are written at).
-        sigma_depth: robust kernel width of the depth and points terms, cm.
+        sigma_depth: robust kernel width of the depth and points terms, cm.  0.15 cm is
+            about the axial noise of the simulated SR300 at arm's length; the
+            supplement's sigma_x = 0.3 cm is the width of correspondence residuals,
+            which also carry correspondence and model error.  Measured on a simulated
+            subject (correspondence fit refined): 0.3 cm left the fitted-to-true
+            surface error at 1.03 mm and raised E_d2m, 0.15 cm gave 0.80 mm and lowered it.
         kernel: "cauchy", "geman_mcclure" or "l2".
         truncation: depth residuals beyond this (cm) cost a constant, pull nothing.
         sigma_px: width of the silhouette term, pixels (full resolution).
+        silhouette_band: dead zone of the silhouette term, pixels (full resolution): the
+            observed silhouette is uncertain by about this much (edge dropouts).
+        rebuild_px: rebuild a frame's BVH only when a surface vertex moved by more than
+            this many (strided) pixels in the image since the last rebuild; otherwise
+            the rays keep the triangles they hit and the intersection is recomputed
+            exactly on the moved triangles (the depth is exact, only which triangle a
+            ray hits is up to rebuild_px old).  0 rebuilds at every evaluation.
+        min_cosine: floor of the incidence cosine that turns a depth difference into a
+            distance along the observed normal (see the depth term).
         lambda_depth, lambda_points, lambda_silhouette: term weights.
         points_equivalent: each frame's data counts as this many independent points
             (see the module docstring); 0 disables the normalisation (weight 1 per pixel).
@@ -112,10 +137,13 @@ class RenderEnergyConfig:
 
     stride: int = 4
     level: int = 3
-    sigma_depth: float = 0.3
+    sigma_depth: float = 0.15
     kernel: str = "cauchy"
     truncation: float = 2.0
     sigma_px: float = 2.0
+    silhouette_band: float = 2.0
+    rebuild_px: float = 0.25
+    min_cosine: float = 0.3
     lambda_depth: float = 1.0
     lambda_points: float = 1.0
     lambda_silhouette: float = 1.0
@@ -129,6 +157,10 @@ class RenderEnergyConfig:
             raise ValueError(f"level must be 1..8, got {self.level}")
         if self.kernel not in ("cauchy", "geman_mcclure", "l2"):
             raise ValueError(f"kernel must be 'cauchy', 'geman_mcclure' or 'l2', got {self.kernel!r}")
+        if not 0 < self.min_cosine <= 1:
+            raise ValueError(f"min_cosine must be in (0, 1], got {self.min_cosine}")
+        if not self.rebuild_px >= 0:
+            raise ValueError(f"rebuild_px must be >= 0, got {self.rebuild_px}")
         for name in ("sigma_depth", "truncation", "sigma_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -148,6 +180,8 @@ class FrameTarget:
         nearest: (H', W', 2) full-resolution pixel coordinates (u, v) of the nearest
             observed hand pixel (distance transform of the full-resolution mask).
         weight: the frame's data weight (``points_equivalent / n_observed``).
+        cosine: (H', W') ``|n . d|`` of the observed surface normal n (from the depth,
+            smoothed) and the unit ray d, clipped to [``min_cosine``, 1]; 1 off the hand.
     """
 
     depth: np.ndarray
@@ -155,6 +189,7 @@ class FrameTarget:
     points: np.ndarray
     nearest: np.ndarray
     weight: float
+    cosine: np.ndarray
 
 
 def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
@@ -178,8 +213,28 @@ def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
             w = cfg.points_equivalent / max(n_obs, 1)
         else:
             w = 1.0
-        out.append(FrameTarget(zs, hand, rays * zs[..., None], near, float(w)))
+        out.append(FrameTarget(zs, hand, rays * zs[..., None], near, float(w),
+                               _cosines(z, full, intr, k, cfg.min_cosine)))
     return out
+
+
+def _cosines(z: np.ndarray, hand: np.ndarray, intr: Intrinsics, k: int, floor: float) -> np.ndarray:
+    """``|n . d|`` per strided pixel from the observed depth (Gaussian-smoothed inside the
+    hand, sigma 1.5 px, so that sensor noise does not tilt the normals)."""
+    from ahs.sensor.camera import normals_from_depth
+
+    if not hand.any():
+        return np.ones(z[::k, ::k].shape)
+    m = hand.astype(np.float64)
+    zs = ndimage.gaussian_filter(np.where(hand, z, 0.0), 1.5)
+    ws = ndimage.gaussian_filter(m, 1.5)
+    zsm = np.where(hand & (ws > 1e-6), zs / np.maximum(ws, 1e-6), 0.0)
+    n, valid = normals_from_depth(zsm, intr, 1)
+    d = ray_directions(intr, 1)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    cos = np.abs(np.einsum("hwc,hwc->hw", np.nan_to_num(n), d))
+    cos = np.where(valid, np.clip(cos, floor, 1.0), 1.0)
+    return cos[::k, ::k]
 
 
 def padded_rows(W: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
@@ -198,21 +253,194 @@ def padded_rows(W: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass
 class _Rows:
-    """Residual rows of one frame with their derivatives w.r.t. triangle vertices."""
+    """Residual rows of one frame.  Every row depends on the model through one surface
+    point ``h = sum_k b_k q_{t_k}`` (the hit, closest or silhouette point of a triangle
+    t with barycentrics b held fixed), so its derivative is rank one:
+    ``d r / d q_{t_k} = b_k c`` with ``c = d r / d h`` (3,)."""
 
     r: list = field(default_factory=list)  # (n,) residuals
-    tv: list = field(default_factory=list)  # (n, 3) tessellation vertex ids
-    g: list = field(default_factory=list)  # (n, 3, 3) d r / d q_k
+    tri: list = field(default_factory=list)  # (n,) tessellation triangle
+    bary: list = field(default_factory=list)  # (n, 3)
+    c: list = field(default_factory=list)  # (n, 3) d r / d h
 
-    def add(self, r, tv, g) -> None:
+    def add(self, r, tri, bary, c) -> None:
         self.r.append(np.asarray(r, float))
-        self.tv.append(np.asarray(tv, np.int64))
-        self.g.append(np.asarray(g, float))
+        self.tri.append(np.asarray(tri, np.int64))
+        self.bary.append(np.asarray(bary, float))
+        self.c.append(np.asarray(c, float))
 
     def stack(self):
         if not self.r:
-            return np.zeros(0), np.zeros((0, 3), np.int64), np.zeros((0, 3, 3))
-        return np.concatenate(self.r), np.concatenate(self.tv), np.concatenate(self.g)
+            return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+        return tuple(np.concatenate(x) for x in (self.r, self.tri, self.bary, self.c))
+
+
+def triangle_supports(W: sp.spmatrix, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per tessellation triangle, the control vertices its three corners depend on.
+
+    Returns:
+        cols (T, K) int64 control-vertex ids (padded with repeats of the first, weight
+        0) and weights (T, 3, K) with ``q_{t_k} = sum_s weights[t, k, s] X[cols[t, s]]``.
+    """
+    Wc, Wv = padded_rows(W)
+    tri = np.asarray(triangles, dtype=np.int64)
+    c3 = Wc[tri].reshape(len(tri), -1)  # (T, 3K) with repeats
+    v3 = Wv[tri]  # (T, 3, K)
+    c3 = np.where(v3.reshape(len(tri), -1) != 0, c3, -1)
+    srt = np.sort(c3, axis=1)
+    uniq = np.concatenate([np.ones((len(tri), 1), bool), srt[:, 1:] != srt[:, :-1]], axis=1) & (srt >= 0)
+    K = int(uniq.sum(axis=1).max())
+    cols = np.zeros((len(tri), K), dtype=np.int64)
+    wts = np.zeros((len(tri), 3, K))
+    for t in range(len(tri)):
+        u = srt[t][uniq[t]]
+        cols[t, : len(u)] = u
+        cols[t, len(u):] = u[0]
+        pos = {int(v): i for i, v in enumerate(u)}
+        for k in range(3):
+            row = Wc[tri[t, k]]
+            for j, wv in zip(row, Wv[tri[t, k]]):
+                if wv != 0:
+                    wts[t, k, pos[int(j)]] += wv
+    return cols, wts
+
+
+@dataclass(frozen=True)
+class FrameLinearisation:
+    """One frame's factored Jacobian (see :meth:`RenderProblem.frame_linearisation`)."""
+
+    S: sp.csr_matrix  # (rows, 3 T_u)
+    Wu: sp.csr_matrix  # (T_u, M) tessellation rows of the touched vertices
+    weights: np.ndarray  # (M, B) skinning weights
+    Vh: np.ndarray  # (M, 4) homogeneous rest vertices of the frame's instance mesh
+    dM: np.ndarray | None  # (B, P', 12) d M_b / d(theta_f, kappa)
+    pk_cols: np.ndarray  # (P',) global columns of dM
+    R: np.ndarray | None  # (M, 3, 3) linear part of each vertex's skinning (core columns)
+    core_offset: int
+    gram: np.ndarray | None = None  # (P', P') J_f^T J_f on pk_cols (from a row subsample)
+    diag: np.ndarray | None = None  # (n,) diag(J_f^T J_f) (from the same subsample)
+
+    @property
+    def n_rows(self) -> int:
+        return self.S.shape[0]
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        M_ = self.weights.shape[0]
+        dX = np.zeros((M_, 3))
+        if self.dM is not None:
+            dMx = np.einsum("bpk,p->bk", self.dM, x[self.pk_cols])  # (B, 12)
+            A = (self.weights @ dMx).reshape(M_, 3, 4)
+            dX += np.einsum("mij,mj->mi", A, self.Vh)
+        if self.R is not None:
+            o = self.core_offset
+            dX += np.einsum("mij,mj->mi", self.R, x[o:o + 3 * M_].reshape(M_, 3))
+        return self.S @ (self.Wu @ dX).ravel()
+
+    def rmatvec_into(self, y: np.ndarray, out: np.ndarray) -> None:
+        """out += J_f^T y."""
+        gX = self.Wu.T @ (self.S.T @ y).reshape(-1, 3)  # (M, 3)
+        if self.dM is not None:
+            gM = self.weights.T @ (gX[:, :, None] * self.Vh[:, None, :]).reshape(len(gX), 12)  # (B, 12)
+            out[self.pk_cols] += np.einsum("bpk,bk->p", self.dM, gM)
+        if self.R is not None:
+            o = self.core_offset
+            out[o:o + gX.size] += np.einsum("mij,mi->mj", self.R, gX).ravel()
+
+
+class JacobianOperator(LinearOperator):
+    """The stacked Jacobian of all frames' render rows and the priors, matrix-free."""
+
+    def __init__(self, frames: list[FrameLinearisation], prior: sp.csr_matrix, n: int,
+                 layout: Any = None):
+        self.frames = frames
+        self.prior = prior
+        self.layout = layout
+        self.row_counts = [fl.n_rows for fl in frames] + [prior.shape[0]]
+        self.offsets = np.concatenate([[0], np.cumsum(self.row_counts)])
+        super().__init__(dtype=np.float64, shape=(int(self.offsets[-1]), n))
+
+    def _matvec(self, x):
+        x = np.asarray(x, dtype=np.float64).ravel()
+        parts = [fl.matvec(x) for fl in self.frames]
+        parts.append(self.prior @ x)
+        return np.concatenate(parts)
+
+    def _rmatvec(self, y):
+        y = np.asarray(y, dtype=np.float64).ravel()
+        out = np.asarray(self.prior.T @ y[self.offsets[-2]:], dtype=np.float64).copy()
+        for fl, a, b in zip(self.frames, self.offsets[:-2], self.offsets[1:-1]):
+            if b > a:
+                fl.rmatvec_into(y[a:b], out)
+        return out
+
+    def diagonal_estimate(self) -> np.ndarray:
+        """diag(J^T J): exact for the priors, from each frame's row subsample (exact
+        when it has at most :data:`GRAM_ROWS` rows)."""
+        d = np.asarray(self.prior.multiply(self.prior).sum(axis=0)).ravel()
+        for fl in self.frames:
+            if fl.n_rows and fl.diag is not None:
+                d += fl.diag
+        return d
+
+    def preconditioner(self, mu: float, D: np.ndarray) -> LinearOperator:
+        """Block-Jacobi approximation of ``(J^T J + mu diag(D))^-1``.
+
+        Blocks: the core (the priors' sparse core-core block, whose ARAP part makes it
+        stiff, plus the frames' diagonal, factorised with SuperLU), kappa, and each
+        frame's pose (the frames' Gram blocks plus the priors'); coupling between
+        blocks is left to CG.
+        """
+        import scipy.sparse.linalg as spla
+
+        lay = self.layout
+        n = self.shape[1]
+        JtJp = (self.prior.T @ self.prior).tocsr()
+        dfr = self.diagonal_estimate() - np.asarray(self.prior.multiply(self.prior).sum(axis=0)).ravel()
+        solves = []
+        covered = np.zeros(n, bool)
+        if "core" in lay.offsets:
+            c = np.arange(lay.offsets["core"], lay.offsets["core"] + lay.sizes["core"])
+            A = JtJp[c][:, c] + sp.diags(dfr[c] + mu * D[c])
+            lu = spla.splu(A.tocsc())
+            solves.append((c, lu.solve))
+            covered[c] = True
+        dense = []
+        if "kappa" in lay.offsets:
+            dense.append(("kappa", np.arange(lay.offsets["kappa"], lay.offsets["kappa"] + lay.sizes["kappa"])))
+        if "theta" in lay.offsets:
+            P = lay.per_frame["theta"]
+            for f in range(len(self.frames)):
+                o = lay.offsets["theta"] + f * P
+                dense.append(("theta", np.arange(o, o + P)))
+        for _, cols in dense:
+            A = JtJp[cols][:, cols].toarray()
+            for fl in self.frames:
+                if fl.gram is None:
+                    continue
+                pos = {int(v): i for i, v in enumerate(fl.pk_cols)}
+                loc = [pos.get(int(v), -1) for v in cols]
+                if min(loc) < 0:
+                    continue
+                A += fl.gram[np.ix_(loc, loc)]
+            A[np.diag_indices_from(A)] += mu * D[cols]
+            try:
+                cf = np.linalg.cholesky(A)
+                solves.append((cols, functools.partial(_chol_solve, cf)))
+            except np.linalg.LinAlgError:
+                dd = np.maximum(np.diag(A), 1e-300)
+                solves.append((cols, lambda v, dd=dd: v / dd))
+            covered[cols] = True
+        rest = np.flatnonzero(~covered)
+        drest = np.maximum(D[rest] * (1 + mu), 1e-300)
+
+        def apply(v):
+            out = np.empty_like(v)
+            for cols, fn in solves:
+                out[cols] = fn(v[cols])
+            out[rest] = v[rest] / drest
+            return out
+
+        return LinearOperator((n, n), matvec=apply, dtype=np.float64)
 
 
 class RenderProblem:
@@ -229,15 +457,15 @@ class RenderProblem:
         cfg: the energy.
         active: unknown blocks, a subset of ("core", "kappa", "theta").
         frame_gaps: video frames between consecutive keyframes (motion term).
-        renderer: optional :class:`ahs.sensor.render.DepthRenderer` to reuse (its
-            intrinsics and stride must match).
+        renderer: unused (kept for callers of an earlier signature); each frame has its
+            own :class:`ahs.sensor.render.DepthRenderer`, so that a frame whose mesh
+            barely moved keeps its BVH (see :meth:`render_frame`).
     """
 
     def __init__(self, model: Any, data: FitData, init: FitParams, cfg: RenderEnergyConfig,
                  active: tuple[str, ...] = ("core", "kappa", "theta"),
                  frame_gaps: np.ndarray | None = None, renderer: Any = None):
         from ahs.fit.correspondence import state_from_params
-        from ahs.sensor.render import DepthRenderer
 
         bad = set(active) - {"core", "kappa", "theta"}
         if bad:
@@ -250,19 +478,22 @@ class RenderProblem:
                                 cfg.energy, active=tuple(active), use_instances=False, frame_gaps=frame_gaps)
         self.layout = self.prior.layout
         self.tess = model.tessellation(cfg.level)
-        self.Wc, self.Wv = padded_rows(self.tess.W)
         self.W = sp.csr_matrix(self.tess.W)
+        self.sup_cols, self.sup_w = _supports(model.handedness, cfg.level, self.W, self.tess.triangles)
+        self.Wb = np.asarray(self.W @ np.asarray(model.template.weights, dtype=np.float64))  # (T, B)
+        self.vert_tris = _vertex_triangles(self.tess.triangles, self.W.shape[0])
         st = state_from_params(init, np.zeros(0, np.int64), np.zeros((0, 2)), True, model)
         self.rest_delta = st.inst - st.core[None]  # (F, M, 3), held fixed
         self.targets = frame_targets(data, cfg)
-        if renderer is None:
-            renderer = DepthRenderer(self.intr, cfg.stride)
-        self.renderer = renderer
-        if tuple(renderer.shape) != self.intr.strided_shape(cfg.stride):
-            raise ValueError("renderer resolution does not match the stride")
+        self._renderers: list[Any] = [None] * self.F
+        self._rebuilt_uv: list[np.ndarray | None] = [None] * self.F
+        self.counters = {"renders": 0, "rebuilds": 0, "frame_evaluations": 0, "frame_s": 0.0}
         self.weights = np.asarray(model.template.weights, dtype=np.float64)  # (M, B)
         self.B = self.weights.shape[1]
         self._cache: dict[int, tuple[bytes, Any]] = {}
+        self._rows_cache: dict[int, tuple[bytes, Any]] = {}
+        self._skin_cache: dict[int, tuple[Any, Any]] = {}
+        self._rest_cache: tuple[bytes, Any] | None = None
 
     # -- state ------------------------------------------------------------------------
     def initial_state(self, init: FitParams) -> en.State:
@@ -279,25 +510,63 @@ class RenderProblem:
     def retract(self, state: en.State, delta: np.ndarray) -> en.State:
         return self.prior.retract(state, delta)
 
+    def renderer(self, f: int) -> Any:
+        """Frame f's :class:`~ahs.sensor.render.DepthRenderer` (created on first use)."""
+        from ahs.sensor.render import DepthRenderer
+
+        if self._renderers[f] is None:
+            self._renderers[f] = DepthRenderer(self.intr, self.cfg.stride)
+        return self._renderers[f]
+
     # -- geometry ---------------------------------------------------------------------
+    def skinning(self, state: en.State, f: int):
+        """``(M_b, dM/dtheta, dM/dkappa)`` of frame f (cached; the rest chain per kappa)."""
+        key = (state.theta[f].tobytes(), state.kappa.tobytes())
+        hit = self._skin_cache.get(f)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        kb = state.kappa.tobytes()
+        if self._rest_cache is None or self._rest_cache[0] != kb:
+            self._rest_cache = (kb, kin.rest_chain(self.model.skeleton, state.kappa, True))
+        out = kin.skinning_transforms(self.model.skeleton, state.theta[f], state.kappa, True,
+                                      rest=self._rest_cache[1])
+        self._skin_cache[f] = (key, out)
+        return out
+
     def frame_mesh(self, state: en.State, f: int) -> tuple[np.ndarray, np.ndarray]:
         """Posed tessellation vertices q_f (T, 3) and the rest mesh V_f (M, 3) of frame f."""
         Vf = state.core + self.rest_delta[f]
-        X = kin.pose_vertices(self.model.skeleton, self.weights, Vf, state.theta[f], state.kappa).points
+        M = self.skinning(state, f)[0]
+        A = (self.weights @ M.reshape(self.B, 12)).reshape(-1, 3, 4)  # LBS, per vertex
+        X = np.einsum("mij,mj->mi", A[:, :, :3], Vf) + A[:, :, 3]
         return np.asarray(self.W @ X), Vf
+
+    @staticmethod
+    def _key(state: en.State, f: int) -> bytes:
+        return np.concatenate([state.core.ravel(), state.kappa, state.theta[f]]).tobytes()
 
     def render_frame(self, state: en.State, f: int):
         """Rebuild the BVH for frame f and cast the rays (cached per frame and state)."""
-        key = np.concatenate([state.core.ravel(), state.kappa, state.theta[f]]).tobytes()
+        key = self._key(state, f)
         hit = self._cache.get(f)
         if hit is not None and hit[0] == key:
             return hit[1]
         q, Vf = self.frame_mesh(state, f)
-        r = self.renderer
+        r = self.renderer(f)
+        uv = _project(q, self.intr) / self.cfg.stride
+        self.counters["renders"] += 1
         if "hand" not in r.names:
             r.add_mesh("hand", q, self.tess.triangles)
+            self._rebuilt_uv[f] = uv
+            self.counters["rebuilds"] += 1
         else:
-            r.set_vertices("hand", q, rebuild=True)
+            last = self._rebuilt_uv[f]
+            moved = np.inf if last is None else float(np.max(np.abs(uv - last)))
+            rebuild = not moved <= self.cfg.rebuild_px
+            r.set_vertices("hand", q, rebuild=rebuild)
+            if rebuild:
+                self._rebuilt_uv[f] = uv
+                self.counters["rebuilds"] += 1
         vj = r.vertex_jacobian("hand")
         out = (q, Vf, vj)
         self._cache[f] = (key, out)
@@ -317,11 +586,17 @@ class RenderProblem:
             d r / d q (n, 3, 3)), terms = energy per data term, assignment = what was used.
         """
         cfg, L, tg = self.cfg, self.L, self.targets[f]
-        if assignment is None:
+        fresh = assignment is None
+        if fresh:
+            key = self._key(state, f)
+            hit = self._rows_cache.get(f)
+            if hit is not None and hit[0] == key:
+                return hit[1]
             q, Vf, vj = self.render_frame(state, f)
             assignment = self._assign(f, q, vj)
+            # Dr.Jit's per-vertex derivatives are b_k dz/dh; their sum is dz/dh (sum b_k = 1).
             depth_rows = (assignment["d_ray"], vj.depth[assignment["d_sel"]],
-                          vj.d_vertices[assignment["d_sel"]])
+                          vj.d_vertices[assignment["d_sel"]].sum(axis=1), assignment["d_bary"])
         else:
             q, Vf = self.frame_mesh(state, f)
             depth_rows = self._depth_fixed(q, assignment)
@@ -329,10 +604,11 @@ class RenderProblem:
         rows = _Rows()
         terms = {}
         # -- depth: truncated robust residuals on pixels both images call hand.
-        ray, zm, dz = depth_rows
+        ray, zm, dzdh, dbary = depth_rows
         if len(ray):
             zo = tg.depth.ravel()[ray]
-            e = L * (zm - zo)
+            cos = tg.cosine.ravel()[ray]
+            e = L * cos * (zm - zo)
             s = e * e
             tau2 = cfg.truncation ** 2
             inside = s < tau2
@@ -340,7 +616,7 @@ class RenderProblem:
             sw = np.sqrt(w * cfg.lambda_depth)
             r = np.where(inside, sw * g * e, sw * np.sqrt(rho))
             dr_de = np.where(inside, sw * (g + 2.0 * dg * s), 0.0)
-            rows.add(r, self.tess.triangles[assignment["d_tri"]], (dr_de * L)[:, None, None] * dz)
+            rows.add(r, assignment["d_tri"], dbary, (dr_de * L * cos)[:, None] * dzdh)
             terms["depth"] = float(r @ r)
         else:
             terms["depth"] = 0.0
@@ -355,9 +631,7 @@ class RenderProblem:
             sw = np.sqrt(w * cfg.lambda_points)
             r = sw * g[:, None] * e  # (n, 3)
             Mrob = sw * (g[:, None, None] * np.eye(3) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :])
-            # d r_i / d q_k = -L Mrob[i, :] b_k
-            G = -L * Mrob[:, :, None, :] * pbary[:, None, :, None]  # (n, 3 rows, 3 verts, 3)
-            rows.add(r.ravel(), np.repeat(tv, 3, axis=0), G.reshape(-1, 3, 3))
+            rows.add(r.ravel(), np.repeat(ptri, 3), np.repeat(pbary, 3, axis=0), (-L * Mrob).reshape(-1, 3))
             terms["points"] = float(np.sum(r * r))
         else:
             terms["points"] = 0.0
@@ -376,17 +650,17 @@ class RenderProblem:
             P[:, 0, 2] = -fx * h[:, 0] / (z * z)
             P[:, 1, 1] = fy / z
             P[:, 1, 2] = -fy * h[:, 1] / (z * z)
-            G = sw * P[:, :, None, :] * sbary[:, None, :, None]  # (n, 2, 3, 3)
-            rows.add(r.ravel(), np.repeat(tv, 2, axis=0), G.reshape(-1, 3, 3))
+            rows.add(r.ravel(), np.repeat(stri, 2), np.repeat(sbary, 2, axis=0), (sw * P).reshape(-1, 3))
             terms["silhouette"] = float(np.sum(r * r))
         else:
             terms["silhouette"] = 0.0
-        return rows.stack(), terms, assignment
+        out = (rows.stack(), terms, assignment)
+        if fresh:
+            self._rows_cache[f] = (key, out)
+        return out
 
     def _assign(self, f: int, q: np.ndarray, vj: Any) -> dict:
         """Which pixel feeds which term, from a fresh render of frame f."""
-        import igl
-
         tg, cfg = self.targets[f], self.cfg
         n_rays = tg.hand.size
         hand = tg.hand.ravel()
@@ -398,24 +672,25 @@ class RenderProblem:
         # Points the rendering misses.
         miss = np.flatnonzero(hand & ~rendered)
         pts = tg.points.reshape(-1, 3)[miss]
-        if len(pts):
-            _, I, C = igl.point_mesh_squared_distance(pts, q, self.tess.triangles.astype(np.int64))
-            I = np.asarray(I, dtype=np.int64).ravel()
-            tv = self.tess.triangles[I]
-            bary = _barycentric(np.asarray(C), q[tv])
-        else:
-            I = np.zeros(0, np.int64)
-            bary = np.zeros((0, 3))
+        _, I, bary = closest_points(pts, q, self.tess.triangles, self.vert_tris)
         # Model over observed background (or over something far behind it).
         over = ~both
         zr = vj.depth
         zo_r = zo[vj.ray]
         tau_m = cfg.truncation / self.L
-        background = (zo_r <= 0) | (zo_r > zr + tau_m)
+        # The observed silhouette is uncertain by a few pixels (sensors drop and smear
+        # pixels along depth edges; flying pixels were removed), so model pixels within
+        # silhouette_band of the observed hand pull nothing, and the others are pulled
+        # to a target that far outside it (a dead zone, continuous at its edge).
+        near = tg.nearest.reshape(-1, 2)[vj.ray]
+        pix = np.stack(np.unravel_index(vj.ray, tg.hand.shape)[::-1], axis=1).astype(np.float64) * cfg.stride
+        off = pix - near
+        dist = np.linalg.norm(off, axis=1)
+        background = ((zo_r <= 0) | (zo_r > zr + tau_m)) & (dist > cfg.silhouette_band)
         s_sel = np.flatnonzero(over & background)
-        target = tg.nearest.reshape(-1, 2)[vj.ray[s_sel]]
+        target = near[s_sel] + off[s_sel] * (cfg.silhouette_band / np.maximum(dist[s_sel], 1e-9))[:, None]
         return {
-            "d_ray": vj.ray[d_sel], "d_sel": d_sel, "d_tri": vj.triangle[d_sel],
+            "d_ray": vj.ray[d_sel], "d_sel": d_sel, "d_tri": vj.triangle[d_sel], "d_bary": vj.bary[d_sel],
             "p_pts": pts, "p_tri": I, "p_bary": bary,
             "s_tri": vj.triangle[s_sel], "s_bary": vj.bary[s_sel], "s_target": target,
             "n_rendered": int(len(vj.ray)), "n_observed": int(hand.sum()),
@@ -425,7 +700,7 @@ class RenderProblem:
         """Depth and d depth / d q of the assignment's pixels on their fixed triangles (numpy)."""
         ray, tri = a["d_ray"], a["d_tri"]
         if len(ray) == 0:
-            return ray, np.zeros(0), np.zeros((0, 3, 3))
+            return ray, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
         d = ray_directions(self.intr, self.cfg.stride).reshape(-1, 3)[ray]
         p = q[self.tess.triangles[tri]]  # (n, 3, 3)
         nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
@@ -434,26 +709,35 @@ class RenderProblem:
         h = t[:, None] * d
         bary = _barycentric(h, p)
         nu = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
-        g = bary[:, :, None] * (nu / np.sum(nu * d, axis=1, keepdims=True))[:, None, :]
-        return ray, t, g
+        return ray, t, nu / np.sum(nu * d, axis=1, keepdims=True), bary
 
     # -- the whole energy -----------------------------------------------------------------
-    def evaluate(self, state: en.State, jacobian: bool = True, assignments: list | None = None) -> dict:
+    def evaluate(self, state: en.State, jacobian: bool | str = True, assignments: list | None = None) -> dict:
         """Residuals (and Jacobian) of the data terms of every frame and the priors.
 
+        Args:
+            jacobian: False; True or "operator": "J" is a matrix-free
+                :class:`scipy.sparse.linalg.LinearOperator` with a diagonal estimate
+                "jtj_diag" (what the fitter uses: no per-pixel Jacobian rows are
+                formed); "explicit": "J" is the csr matrix (tests, small problems).
+            assignments: see :meth:`frame_rows`.
         Returns:
             dict with "r" (R,), "terms", "energy", "assignments" (per frame), "stats"
-            and, with ``jacobian``, "J" (csr (R, n)).
+            and, with a Jacobian, "J" (R, n) (and "jtj_diag" (n,) for the operator).
         """
-        pe = self.prior.evaluate(state, jacobian)
+        mode = "operator" if jacobian is True else jacobian
+        if mode not in (False, "operator", "explicit"):
+            raise ValueError(f"jacobian must be False, True, 'operator' or 'explicit', got {jacobian!r}")
+        pe = self.prior.evaluate(state, bool(mode))
         lay = self.layout
         n = lay.n
-        rs, blocks = [], []
+        rs, blocks, lins = [], [], []
         terms = {t: 0.0 for t in RENDER_TERMS}
         out_assign = []
         stats = {"n_depth": 0, "n_points": 0, "n_silhouette": 0}
         for f in range(self.F):
-            (r, tv, g), tf, a = self.frame_rows(state, f, None if assignments is None else assignments[f])
+            t0 = time.perf_counter()
+            (r, tri, bary, c), tf, a = self.frame_rows(state, f, None if assignments is None else assignments[f])
             out_assign.append(a)
             for k in RENDER_TERMS:
                 terms[k] += tf[k]
@@ -461,67 +745,137 @@ class RenderProblem:
             stats["n_points"] += len(a["p_pts"])
             stats["n_silhouette"] += len(a["s_tri"])
             rs.append(r)
-            if jacobian:
-                blocks.append(self._frame_jacobian(state, f, tv, g, n))
+            if mode == "explicit":
+                blocks.append(self._frame_jacobian(state, f, tri, bary, c, n))
+            elif mode == "operator":
+                lins.append(self.frame_linearisation(state, f, tri, bary, c))
+            self.counters["frame_evaluations"] += 1
+            self.counters["frame_s"] += time.perf_counter() - t0
         prior_terms = {t: pe["terms"][t] for t in _PRIOR_TERMS}
         rs.append(pe["r"])
         r_all = np.concatenate(rs)
         out = {"r": r_all, "terms": {**terms, **prior_terms}, "energy": float(r_all @ r_all),
                "assignments": out_assign, "stats": stats}
-        if jacobian:
+        if mode == "explicit":
             blocks.append(pe["J"])
             out["J"] = sp.vstack(blocks, format="csr")
+        elif mode == "operator":
+            op = JacobianOperator(lins, sp.csr_matrix(pe["J"]), n, lay)
+            out["J"] = op
+            out["jtj_diag"] = op.diagonal_estimate()
+            out["preconditioner"] = op.preconditioner
         return out
 
-    def _frame_jacobian(self, state: en.State, f: int, tv: np.ndarray, g: np.ndarray, n_cols: int) -> sp.csr_matrix:
-        """(rows, n) Jacobian of frame f's rows from their d r / d q (see the module docstring)."""
+    def frame_linearisation(self, state: en.State, f: int, tri: np.ndarray, bary: np.ndarray,
+                            c: np.ndarray) -> "FrameLinearisation":
+        """The factored Jacobian of frame f's rows, for matrix-free products.
+
+        ``J_f x = S_f W_u dX(x)``: ``S_f`` (rows x 3 T_u, 9 non-zeros per row,
+        ``b_k c``) maps the motion of the T_u tessellation vertices the rows touch to
+        the residuals, ``W_u`` the control-vertex motion to theirs, and ``dX(x)``
+        follows from LBS at bone level (``dM = dM/d(theta, kappa) x``; ``R_j dv_j`` for
+        the core).  ``J_f^T y`` runs the same chain backwards.  Products cost
+        O(rows + T_u + M B), never rows x unknowns.  The block-Jacobi Gram block and
+        the diagonal come from explicit rows of at most :data:`GRAM_ROWS` rows,
+        rescaled (a preconditioner need not be exact).
+        """
         lay = self.layout
-        nr = len(tv)
+        nr = len(tri)
+        tv = self.tess.triangles[tri]
+        mark = np.zeros(self.W.shape[0], dtype=bool)
+        mark[tv.ravel()] = True
+        uniq = np.flatnonzero(mark)
+        remap = np.cumsum(mark) - 1
+        local = remap[tv]
+        cols = (3 * local[:, :, None] + np.arange(3)).reshape(nr, 9)
+        vals = (bary[:, :, None] * c[:, None, :]).reshape(nr, 9)
+        S = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(nr + 1, dtype=np.int64) * 9),
+                          shape=(nr, 3 * len(uniq)))
+        Vf = state.core + self.rest_delta[f]
+        M, dMt, dMk = self.skinning(state, f)
+        dms, cols_pk = [], []
+        if "theta" in lay.offsets:
+            dms.append(dMt)
+            cols_pk.append(lay.offsets["theta"] + f * dMt.shape[1] + np.arange(dMt.shape[1]))
+        if "kappa" in lay.offsets:
+            dms.append(dMk)
+            cols_pk.append(lay.offsets["kappa"] + np.arange(dMk.shape[1]))
+        dM = np.concatenate(dms, axis=1).reshape(self.B, -1, 12) if dms else None
+        R = np.einsum("mb,bij->mij", self.weights, M[:, :, :3]) if "core" in lay.offsets else None
+        pk = np.concatenate(cols_pk) if cols_pk else np.zeros(0, np.int64)
+        # Preconditioner pieces from explicit rows of a subsample.
+        gram, diag = None, np.zeros(lay.n)
+        if nr:
+            sub = np.arange(nr) if nr <= GRAM_ROWS else np.linspace(0, nr - 1, GRAM_ROWS).astype(np.int64)
+            Js = self._frame_jacobian(state, f, tri[sub], bary[sub], c[sub], lay.n)
+            scale = nr / len(sub)
+            diag = np.asarray(Js.multiply(Js).sum(axis=0)).ravel() * scale
+            if len(pk):
+                Jd = Js[:, pk].toarray()
+                gram = (Jd.T @ Jd) * scale
+        return FrameLinearisation(
+            S=S, Wu=self.W[uniq], weights=self.weights, Vh=np.concatenate([Vf, np.ones((len(Vf), 1))], axis=1),
+            dM=dM, pk_cols=pk, R=R, core_offset=lay.offsets.get("core", -1), gram=gram, diag=diag)
+
+    def _frame_jacobian(self, state: en.State, f: int, tri: np.ndarray, bary: np.ndarray, c: np.ndarray,
+                        n_cols: int) -> sp.csr_matrix:
+        """(rows, n) Jacobian of frame f's rows (see the module docstring and :class:`_Rows`).
+
+        A row's surface point is ``h = sum_s u_s X_{j_s}`` over the control vertices of
+        its triangle's support (``u = sum_k b_k W[t_k, j_s]``), and
+        ``X_j = sum_b w_jb M_b [v_j; 1]``, so ``d r / d theta = <c (x) a, d M / d theta>``
+        with ``a_b = sum_s u_s w_{j_s b} [v_{j_s}; 1]``, and ``d r / d v_j = u_j c^T R_j``.
+        """
+        lay = self.layout
+        nr = len(tri)
         if nr == 0:
             return sp.csr_matrix((0, n_cols))
         Vf = state.core + self.rest_delta[f]
-        M, dMt, dMk = kin._skinning(self.model.skeleton, state.theta[f], state.kappa, True)
+        M, dMt, dMk = self.skinning(state, f)
+        cols_ = self.sup_cols[tri]  # (n, K)
+        K = cols_.shape[1]
+        # (Large 2-D operations only: numpy's batched small matmuls cost a call per row.)
+        u = np.sum(bary[:, :, None] * self.sup_w[tri], axis=1)  # (n, K)
         cols, vals = [], []
-        need_A = "theta" in lay.offsets or "kappa" in lay.offsets
-        if need_A:
-            # E[n, b, i, j] = sum_k g[n, k, i] A[t_k, b, j]; A_tb = sum_j W_tj w_jb [v_j; 1].
-            E = np.zeros((nr, self.B, 3, 4))
+        if "theta" in lay.offsets or "kappa" in lay.offsets:
             Vh = np.concatenate([Vf, np.ones((len(Vf), 1))], axis=1)
-            for k in range(3):
-                Ak = self._rows_A(tv[:, k], Vh)  # (n, B, 4)
-                E += g[:, k, None, :, None] * Ak[:, :, None, :]
-            Ef = E.reshape(nr, -1)
-            if "theta" in lay.offsets:
-                P = dMt.shape[1]
-                cols.append(np.broadcast_to(lay.offsets["theta"] + f * P + np.arange(P), (nr, P)))
-                vals.append(Ef @ dMt.transpose(0, 2, 3, 1).reshape(-1, P))
-            if "kappa" in lay.offsets:
-                S = dMk.shape[1]
-                cols.append(np.broadcast_to(lay.offsets["kappa"] + np.arange(S), (nr, S)))
-                vals.append(Ef @ dMk.transpose(0, 2, 3, 1).reshape(-1, S))
+            wv = (self.weights[:, :, None] * Vh[:, None, :]).reshape(len(Vf), -1)  # (M, B*4)
+            U = sp.csr_matrix((u.ravel(), cols_.ravel(), np.arange(nr + 1, dtype=np.int64) * K),
+                              shape=(nr, len(Vf)))
+            a = np.asarray(U @ wv)  # (n, B*4): sum_s u_s w_sb [v_s; 1]
+            # d r / d p = sum_i c_i sum_(b,j) a_bj dM[b, p, i, j]: three GEMMs.
+            for name, dM in (("theta", dMt), ("kappa", dMk)):
+                if name not in lay.offsets:
+                    continue
+                P = dM.shape[1]
+                Dm = dM.transpose(2, 0, 3, 1).reshape(3, self.B * 4, P)  # (i, (b, j), p)
+                J = c[:, 0:1] * (a @ Dm[0]) + c[:, 1:2] * (a @ Dm[1]) + c[:, 2:3] * (a @ Dm[2])
+                start = lay.offsets[name] + (f * P if name == "theta" else 0)
+                cols.append(np.broadcast_to(start + np.arange(P), (nr, P)))
+                vals.append(J)
         if "core" in lay.offsets:
-            # d r / d v_j = sum_k g_k^T W[t_k, j] R_j, R_j = sum_b w_jb M_b[:, :3].
-            R = np.einsum("mb,bij->mij", self.weights, M[:, :, :3])
-            K = self.Wc.shape[1]
-            c = self.Wc[tv]  # (n, 3, K)
-            wv = self.Wv[tv]  # (n, 3, K)
-            gR = np.einsum("nki,nksij->nksj", g, R[c])  # (n, 3, K, 3)
-            v = (wv[..., None] * gR).reshape(nr, 3 * K * 3)
-            cc = (lay.offsets["core"] + 3 * c[..., None] + np.arange(3)).reshape(nr, 3 * K * 3)
-            cols.append(cc)
-            vals.append(v)
+            R = (self.weights @ M[:, :, :3].reshape(self.B, 9)).reshape(-1, 3, 3)  # (M, 3, 3)
+            G = R.reshape(-1, 9)[cols_]  # (n, K, 9)
+            cR = (c[:, None, 0:1] * G[..., 0:3] + c[:, None, 1:2] * G[..., 3:6]
+                  + c[:, None, 2:3] * G[..., 6:9])  # (n, K, 3): c^T R_s
+            cols.append((lay.offsets["core"] + 3 * cols_[:, :, None] + np.arange(3)).reshape(nr, 3 * K))
+            vals.append((u[:, :, None] * cR).reshape(nr, 3 * K))
         cc = np.concatenate(cols, axis=1)
         vv = np.concatenate(vals, axis=1)
         width = cc.shape[1]
         return sp.csr_matrix((vv.ravel(), cc.ravel(), np.arange(nr + 1, dtype=np.int64) * width),
                              shape=(nr, n_cols))
 
-    def _rows_A(self, t: np.ndarray, Vh: np.ndarray) -> np.ndarray:
-        """A_tb (n, B, 4) for tessellation vertices t, from the padded rows of W."""
-        c = self.Wc[t]  # (n, K)
-        wv = self.Wv[t]
-        # sum_s W[t, s] w[c_s, b] Vh[c_s, j]
-        return np.einsum("ns,nsb,nsj->nbj", wv, self.weights[c], Vh[c], optimize=True)
+
+def _project(q: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    z = np.maximum(q[:, 2], 1e-6)
+    return np.stack([intr.fx * q[:, 0] / z + intr.cx, intr.fy * q[:, 1] / z + intr.cy], axis=1)
+
+
+def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.linalg import solve_triangular
+
+    return solve_triangular(L.T, solve_triangular(L, b, lower=True), lower=False)
 
 
 def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
@@ -538,3 +892,115 @@ def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     v = (d11 * d20 - d01 * d21) / den
     w = (d00 * d21 - d01 * d20) / den
     return np.stack([1.0 - v - w, v, w], axis=1)
+
+
+@functools.lru_cache(maxsize=8)
+def _supports_cached(hand: str, level: int) -> tuple[np.ndarray, np.ndarray]:
+    from ahs.model.hand import load_hand
+
+    tess = load_hand(hand).tessellation(level)
+    cols, w = triangle_supports(tess.W, tess.triangles)
+    cols.setflags(write=False)
+    w.setflags(write=False)
+    return cols, w
+
+
+def _supports(hand: str, level: int, W: sp.spmatrix, triangles: np.ndarray):
+    try:
+        return _supports_cached(hand, level)
+    except Exception:  # noqa: BLE001 - a model not from load_hand: compute directly
+        return triangle_supports(W, triangles)
+
+
+def _vertex_triangles(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V, D) triangles around each vertex, padded with the vertex's first triangle."""
+    tri = np.asarray(triangles, dtype=np.int64)
+    v = tri.ravel()
+    t = np.repeat(np.arange(len(tri)), 3)
+    order = np.argsort(v, kind="stable")
+    v, t = v[order], t[order]
+    counts = np.bincount(v, minlength=n_vertices)
+    D = int(counts.max(initial=1))
+    out = np.zeros((n_vertices, D), dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(v)) - np.repeat(start, counts)
+    out[v, slot] = t
+    first = out[:, :1]
+    mask = np.arange(D)[None, :] >= counts[:, None]
+    return np.where(mask, first, out)
+
+
+def closest_points(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
+                   vert_tris: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest points on a fine triangle mesh: the triangles around the nearest vertex.
+
+    Exact whenever the closest point lies on a triangle incident to the nearest
+    vertex (always, for points near a mesh much finer than their distance to it;
+    tests compare with libigl's exact AABB query).  Costs a k-d tree on the vertices
+    instead of an AABB tree on the triangles (the mesh moves every evaluation).
+
+    Returns:
+        squared distances (n,), triangle ids (n,), barycentrics (n, 3).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) == 0:
+        return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3))
+    _, nv = cKDTree(vertices, balanced_tree=False, compact_nodes=False).query(pts, k=1)
+    cand = vert_tris[nv]  # (n, D)
+    n, D = cand.shape
+    P = np.repeat(pts, D, axis=0)
+    T = vertices[triangles[cand.ravel()]]  # (n D, 3, 3)
+    C, bary = _closest_on_triangles(P, T)
+    d2 = np.sum((C - P) ** 2, axis=1).reshape(n, D)
+    best = np.argmin(d2, axis=1)
+    idx = np.arange(n) * D + best
+    return d2[np.arange(n), best], cand[np.arange(n), best], bary[idx]
+
+
+def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest point to p (n, 3) on triangles (n, 3, 3), with its barycentrics (Ericson 2005, 5.1.5)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.sum(ab * ap, 1)
+    d2 = np.sum(ac * ap, 1)
+    bp = p - b
+    d3 = np.sum(ab * bp, 1)
+    d4 = np.sum(ac * bp, 1)
+    cp = p - c
+    d5 = np.sum(ab * cp, 1)
+    d6 = np.sum(ac * cp, 1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    n = len(p)
+    bary = np.zeros((n, 3))
+    done = np.zeros(n, bool)
+
+    def put(mask, w):
+        nonlocal done
+        m = mask & ~done
+        bary[m] = w[m] if w.ndim == 2 else w
+        done |= m
+
+    eps = 1e-300
+    one = np.ones(n)
+    zero = np.zeros(n)
+    put((d1 <= 0) & (d2 <= 0), np.stack([one, zero, zero], 1))
+    put((d3 >= 0) & (d4 <= d3), np.stack([zero, one, zero], 1))
+    v_ab = d1 / np.where(np.abs(d1 - d3) > eps, d1 - d3, eps)
+    put((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - v_ab, v_ab, zero], 1))
+    put((d6 >= 0) & (d5 <= d6), np.stack([zero, zero, one], 1))
+    w_ac = d2 / np.where(np.abs(d2 - d6) > eps, d2 - d6, eps)
+    put((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - w_ac, zero, w_ac], 1))
+    den_bc = (d4 - d3) + (d5 - d6)
+    w_bc = (d4 - d3) / np.where(np.abs(den_bc) > eps, den_bc, eps)
+    put((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), np.stack([zero, 1 - w_bc, w_bc], 1))
+    den = va + vb + vc
+    den = np.where(np.abs(den) > eps, den, eps)
+    v = vb / den
+    w = vc / den
+    put(np.ones(n, bool), np.stack([1 - v - w, v, w], 1))
+    C = np.einsum("nk,nkd->nd", bary, tri)
+    return C, bary

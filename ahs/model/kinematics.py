@@ -74,6 +74,8 @@ __all__ = [
     "bone_transforms",
     "joint_positions",
     "pose_vertices",
+    "skinning_transforms",
+    "rest_chain",
     "retarget",
 ]
 
@@ -219,6 +221,8 @@ def _chain(
 
     Returns ``C``, ``dC_dphi`` (B, B-1, 3, 4, 4) and ``dC_dbeta`` (B, B, 4, 4)
     (``None`` when ``with_jac`` is false).  ``phi`` is (B-1, 3), ``beta`` (B,).
+    ``C_b = C_p L_b`` with ``L_b = [R_hat_b exp(phi_b) | beta_p t_hat_b (along y)]``;
+    evaluated one tree level at a time (all bones of a level at once).
     """
     B = skel.n_bones
     R_hat, t_hat = skel.local_rest()
@@ -227,32 +231,49 @@ def _chain(
         Rphi, dRphi = exp_map_derivatives(phi)
     else:
         Rphi, dRphi = exp_map(phi), None
+    L = np.zeros((B, 4, 4))
+    L[:, 3, 3] = 1.0
+    L[0, :3, :3], L[0, :3, 3] = R_hat[0], t_hat[0]
+    L[1:, :3, :3] = R_hat[1:] @ Rphi
+    off = t_hat[1:].copy()
+    off[:, 1] *= beta[par[1:]]
+    L[1:, :3, 3] = off
     C = np.zeros((B, 4, 4))
-    C[:, 3, 3] = 1.0
-    C[0, :3, :3], C[0, :3, 3] = R_hat[0], t_hat[0]
+    C[0] = L[0]
     dCp = dCb = None
     if with_jac:
         dCp = np.zeros((B, B - 1, 3, 4, 4))
         dCb = np.zeros((B, B, 4, 4))
-    for b in range(1, B):
-        p = par[b]
-        L = np.eye(4)
-        L[:3, :3] = R_hat[b] @ Rphi[b - 1]
-        off = t_hat[b].copy()
-        off[1] *= beta[p]
-        L[:3, 3] = off
-        C[b] = C[p] @ L
+        dL = np.zeros((B - 1, 3, 4, 4))
+        dL[:, :, :3, :3] = np.einsum("bij,bkjl->bkil", R_hat[1:], dRphi)
+    for lv in _levels(par):
+        p = par[lv]
+        C[lv] = C[p] @ L[lv]
         if with_jac:
             # d(C_p L) = dC_p L + C_p dL; dL is non-zero for phi_b and beta_p only.
-            dCp[b] = dCp[p] @ L
-            dCb[b] = dCb[p] @ L
-            dL = np.zeros((3, 4, 4))
-            dL[:, :3, :3] = R_hat[b] @ dRphi[b - 1]
-            dCp[b, b - 1] += C[p] @ dL
-            dLb = np.zeros((4, 4))
-            dLb[1, 3] = t_hat[b, 1]
-            dCb[b, p] += C[p] @ dLb
+            dCp[lv] = dCp[p] @ L[lv][:, None, None]
+            dCb[lv] = dCb[p] @ L[lv][:, None]
+            dCp[lv, lv - 1] += C[p][:, None] @ dL[lv - 1]
+            dLb = np.zeros((len(lv), 4, 4))
+            dLb[:, 1, 3] = t_hat[lv, 1]
+            dCb[lv, p] += C[p] @ dLb
     return C, dCp, dCb
+
+
+def _levels(parents: np.ndarray) -> list[np.ndarray]:
+    """Non-root bones grouped by depth in the tree, shallowest first."""
+    key = parents.tobytes()
+    hit = _LEVELS.get(key)
+    if hit is None:
+        depth = np.zeros(len(parents), dtype=np.int64)
+        for b in range(1, len(parents)):
+            depth[b] = depth[parents[b]] + 1
+        hit = [np.flatnonzero(depth == d) for d in range(1, int(depth.max(initial=0)) + 1)]
+        _LEVELS[key] = hit
+    return hit
+
+
+_LEVELS: dict[bytes, list[np.ndarray]] = {}
 
 
 def _split(skel: Skeleton, theta: np.ndarray, kappa: np.ndarray):
@@ -297,15 +318,27 @@ class Posed:
     d_vertices: np.ndarray | None = None
 
 
-def _skinning(skel: Skeleton, theta, kappa, with_jac: bool):
+def rest_chain(skel: Skeleton, kappa: np.ndarray, jacobian: bool = True):
+    """The rest-pose chain ``C_b(0, kappa)`` and its bone-length derivatives, for reuse
+    across the frames of one shape (:func:`skinning_transforms` ``rest=``)."""
+    _, _, phi, _, beta = _split(skel, identity_pose(skel.n_bones), kappa)
+    C0, _, dC0b = _chain(skel, np.zeros_like(phi), beta, jacobian)
+    return C0, dC0b
+
+
+def _skinning(skel: Skeleton, theta, kappa, with_jac: bool, rest=None):
     """Skinning transforms ``M_b = G_b(theta,kappa) G_b(0,kappa)^-1`` (B, 3, 4) + Jacobians.
 
-    ``dM_theta`` is (B, n_pose, 3, 4), ``dM_kappa`` (B, n_shape, 3, 4).
+    ``dM_theta`` is (B, n_pose, 3, 4), ``dM_kappa`` (B, n_shape, 3, 4).  ``rest`` is
+    :func:`rest_chain` of the same kappa (computed here when None).
     """
     B = skel.n_bones
     rg, tg, phi, s, beta = _split(skel, theta, kappa)
     C, dCp, dCb = _chain(skel, phi, beta, with_jac)
-    C0, _, dC0b = _chain(skel, np.zeros_like(phi), beta, with_jac)
+    if rest is None or (with_jac and rest[1] is None):
+        C0, _, dC0b = _chain(skel, np.zeros_like(phi), beta, with_jac)
+    else:
+        C0, dC0b = rest
     C0inv = np.linalg.inv(C0)
     K = C @ C0inv  # rigid: [R_rel | t_rel], rest-frame motion of each bone
     if with_jac:
@@ -328,17 +361,29 @@ def _skinning(skel: Skeleton, theta, kappa, with_jac: bool):
     for k in range(3):
         dMt[:, 3 + k, k, 3] = 1.0
     # Local rotations: dK = dC C0^-1.
-    dK = np.einsum("bpkij,bjl->bpkil", dCp, C0inv).reshape(B, 3 * (B - 1), 4, 4)
-    dMt[:, 6:, :, :3] = np.einsum("ij,bpjl->bpil", Rg, dK[:, :, :3, :3])
-    dMt[:, 6:, :, 3] = s * np.einsum("ij,bpj->bpi", Rg, dK[:, :, :3, 3])
+    # (matmul, not einsum: these 5-D contractions dominate a frame's skinning cost)
+    dK = (dCp.reshape(B, -1, 4, 4) @ C0inv[:, None]).reshape(B, 3 * (B - 1), 4, 4)
+    dMt[:, 6:, :, :] = Rg @ dK[:, :, :3, :]
+    dMt[:, 6:, :, 3] *= s
     # Bone-length scales: dK = dC C0^-1 - K dC0 C0^-1.
-    dKb = np.einsum("bpij,bjl->bpil", dCb, C0inv) - np.einsum(
-        "bij,bpjk,bkl->bpil", K, dC0b, C0inv
-    )
-    dMk[:, 1:, :, :3] = np.einsum("ij,bpjl->bpil", Rg, dKb[:, :, :3, :3])
-    dMk[:, 1:, :, 3] = s * np.einsum("ij,bpj->bpi", Rg, dKb[:, :, :3, 3])
+    dKb = dCb @ C0inv[:, None] - K[:, None] @ dC0b @ C0inv[:, None]
+    dMk[:, 1:, :, :] = Rg @ dKb[:, :, :3, :]
+    dMk[:, 1:, :, 3] *= s
     dMk[:, 0, :, 3] = np.einsum("ij,bj->bi", Rg, trel)
     return M, dMt, dMk
+
+
+def skinning_transforms(skel: Skeleton, theta: np.ndarray, kappa: np.ndarray, jacobian: bool = False,
+                        rest=None):
+    """Per-bone skinning transforms ``M_b = G_b(theta, kappa) G_b(0, kappa)^-1`` (B, 3, 4).
+
+    LBS is ``P_i = sum_b w_ib M_b [v_i; 1]`` (:func:`pose_vertices`).  With ``jacobian``
+    also ``dM/dtheta`` (B, n_pose, 3, 4) and ``dM/dkappa`` (B, n_shape, 3, 4), else None:
+    a fitter that chains many points through LBS contracts these small arrays instead
+    of forming per-point Jacobians.  ``rest``: :func:`rest_chain` of ``kappa``, to
+    share between frames.
+    """
+    return _skinning(skel, theta, kappa, jacobian, rest)
 
 
 def pose_vertices(

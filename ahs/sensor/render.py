@@ -173,6 +173,8 @@ class DepthRenderer:
                                                                          dtype=np.float32))
                                            for k in range(3)]))
         dr.eval(self._dir, self._ray)
+        self._dir_np: np.ndarray | None = None
+        self._win_cache: tuple | None = None
         self._meshes: dict[str, _MeshEntry] = {}
         self._scene: Any = None
         self._params: Any = None
@@ -346,7 +348,7 @@ class DepthRenderer:
         local_tri = dr.select(ok, local_tri, -1)
         return ADDepth(depth, ok, mesh_id, local_tri, bary, normal)
 
-    def vertex_jacobian(self, name: str) -> VertexJacobian:
+    def vertex_jacobian(self, name: str, window: bool | None = None) -> VertexJacobian:
         """Depth of the rays that hit mesh ``name`` and its derivatives (numpy, compact).
 
         The derivative of ray n's z-depth with respect to the three vertices of the
@@ -358,6 +360,13 @@ class DepthRenderer:
         through the hit point, barycentrics held fixed); tests check both and finite
         differences.  Visibility (which triangle) is that of the last rebuild.
 
+        Args:
+            window: cast only the rays of the pixels inside the projected bounding box of
+                the mesh (plus a pixel): the same hits, and at full resolution a hand
+                covers a few percent of the image.  Other meshes in front of it are
+                still found (the scene is the same).  None (default): only above 64k
+                rays, where it pays for uploading the window's rays (measured: 57 ->
+                33 ms per rebuild + cast at 640x480, 0.8 -> 3.2 ms at 160x120).
         Returns:
             :class:`VertexJacobian` with one row per ray that hit ``name``.
         """
@@ -369,8 +378,17 @@ class DepthRenderer:
         n_rays = self.shape[0] * self.shape[1]
         if self._scene is None or hi == lo:
             return VertexJacobian.empty()
+        rays, dirs, index = self._ray, self._dir, None
+        if window is None:
+            window = self.shape[0] * self.shape[1] > 65536
+        if window:
+            win = self._window(self._meshes[name].vertices)
+            if win is None:
+                return VertexJacobian.empty()
+            if win != (0, self.shape[0], 0, self.shape[1]):
+                rays, dirs, index = self._window_rays(win)
         with dr.suspend_grad():
-            pi = self._scene.ray_intersect_preliminary(self._ray, coherent=True)
+            pi = self._scene.ray_intersect_preliminary(rays, coherent=True)
             prim = mi.Int32(pi.prim_index)
             lo_d = dr.opaque(mi.Int32, lo)
             act = pi.is_valid() & (prim >= lo_d) & (prim < dr.opaque(mi.Int32, hi))
@@ -381,7 +399,7 @@ class DepthRenderer:
         faces = self._faces_local[name]
         pos = self._pos_dr[name]
         idx = [dr.gather(mi.UInt32, faces, tri * 3 + c) for c in range(3)]
-        d = dr.gather(mi.Vector3f, self._dir, ray)
+        d = dr.gather(mi.Vector3f, dirs, ray)
         ps = [mi.Point3f(dr.detach(dr.gather(mi.Point3f, pos, i))) for i in idx]
         for p in ps:
             dr.enable_grad(p)
@@ -394,12 +412,55 @@ class DepthRenderer:
         def v3(a):
             return _as_n3(np.asarray(a.numpy(), dtype=np.float64))[ok]
         g = np.stack([v3(x) for x in grads], axis=1)  # (n, 3 vertices, 3 coords)
+        ray_np = np.asarray(ray.numpy(), dtype=np.int64)[ok]
+        if index is not None:
+            ray_np = index[ray_np]
         return VertexJacobian(
-            ray=np.asarray(ray.numpy(), dtype=np.int64)[ok],
+            ray=ray_np,
             depth=np.asarray(t.numpy(), dtype=np.float64)[ok],
             triangle=np.asarray(tri.numpy(), dtype=np.int64)[ok],
             vertex_ids=np.stack([np.asarray(i.numpy(), dtype=np.int64)[ok] for i in idx], axis=1),
             bary=v3(bary), normal=v3(normal), d_vertices=g, n_rays=n_rays)
+
+    def _window(self, V: np.ndarray) -> tuple[int, int, int, int] | None:
+        """Strided pixel window (i0, i1, j0, j1) holding the projection of V, or the
+        whole image when V reaches behind the camera; None when it is off-image."""
+        h, w = self.shape
+        if len(V) == 0:
+            return None
+        if np.any(V[:, 2] <= 1e-6):
+            return (0, h, 0, w)
+        intr, k = self.intrinsics, self.stride
+        u = intr.fx * V[:, 0] / V[:, 2] + intr.cx
+        v = intr.fy * V[:, 1] / V[:, 2] + intr.cy
+        j0 = max(int(np.floor(u.min() / k)) - 1, 0)
+        j1 = min(int(np.ceil(u.max() / k)) + 2, w)
+        i0 = max(int(np.floor(v.min() / k)) - 1, 0)
+        i1 = min(int(np.ceil(v.max() / k)) + 2, h)
+        if i1 <= i0 or j1 <= j0:
+            return None
+        return (i0, i1, j0, j1)
+
+    def _window_rays(self, win: tuple[int, int, int, int]):
+        if self._win_cache is not None and self._win_cache[0] == win:
+            return self._win_cache[1]
+        out = self._make_window_rays(win)
+        self._win_cache = (win, out)
+        return out
+
+    def _make_window_rays(self, win: tuple[int, int, int, int]):
+        mi = self._mi
+        i0, i1, j0, j1 = win
+        if self._dir_np is None:
+            self._dir_np = ray_directions(self.intrinsics, self.stride)
+        d = self._dir_np[i0:i1, j0:j1].reshape(-1, 3)
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        index = (ii * self.shape[1] + jj).ravel().astype(np.int64)
+        dn = d / np.linalg.norm(d, axis=1, keepdims=True)
+        f32 = lambda a: mi.Float(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+        dirs = mi.Vector3f(f32(d[:, 0]), f32(d[:, 1]), f32(d[:, 2]))
+        rays = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0), mi.Vector3f(f32(dn[:, 0]), f32(dn[:, 1]), f32(dn[:, 2])))
+        return rays, dirs, index
 
     def render(self) -> DepthRender:
         """Render the stored meshes (no AD) into numpy arrays, see :class:`DepthRender`."""

@@ -164,3 +164,29 @@ def test_config_validates():
     with pytest.raises(ValueError, match="truncation"):
         RenderEnergyConfig(truncation=0)
     assert dataclasses.replace(RenderEnergyConfig(), stride=2).stride == 2
+
+
+def test_matrix_free_operator_equals_the_explicit_jacobian(problem, monkeypatch):
+    """J x and J^T y of the factored operator against the explicit csr Jacobian, and
+    its diagonal (from all rows when a frame has at most GRAM_ROWS) exact."""
+    from ahs.fit import render_energy as re_
+
+    monkeypatch.setattr(re_, "GRAM_ROWS", 100000)
+    prob, start = problem
+    state = prob.initial_state(start)
+    A = prob.evaluate(state, False)["assignments"]
+    ex = prob.evaluate(state, "explicit", A)
+    op = prob.evaluate(state, "operator", A)
+    J, Op = ex["J"], op["J"]
+    assert Op.shape == J.shape and np.array_equal(ex["r"], op["r"])
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        x = rng.normal(size=J.shape[1])
+        y = rng.normal(size=J.shape[0])
+        assert np.allclose(Op.matvec(x), J @ x, rtol=1e-10, atol=1e-10 * np.abs(J @ x).max())
+        assert np.allclose(Op.rmatvec(y), J.T @ y, rtol=1e-10, atol=1e-10 * np.abs(J.T @ y).max())
+    exact = np.asarray(J.multiply(J).sum(axis=0)).ravel()
+    est = op["jtj_diag"]
+    big = exact > 1e-6 * exact.max()
+    ratio = est[big] / exact[big]
+    assert np.allclose(est, exact, rtol=1e-9, atol=1e-12 * exact.max())  # small frames: exact
