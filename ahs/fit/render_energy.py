@@ -98,7 +98,7 @@ __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem"
 RENDER_TERMS = ("depth", "points", "silhouette")
 _PRIOR_TERMS = ("core", "skeleton", "l2", "prior", "motion", "scale")
 #: Rows of a frame used for its preconditioner block (rescaled to all rows).
-GRAM_ROWS = 250
+GRAM_ROWS = 150
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,143 @@
+"""The render-and-compare fitter: it converges towards the truth, keeps BVHs when the
+surface barely moves, and ``ahs fit --method render|both`` writes what CONTRACT.md says."""
+
+from __future__ import annotations
+
+import json
+
+import igl
+import numpy as np
+import pytest
+
+from ahs.config import from_dict, to_dict
+from ahs.fit.data import prepare_data
+from ahs.fit.render import RenderConfig, RenderFitter
+from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, closest_points, triangle_supports
+from ahs.fit.types import FitParams
+from ahs.model.hand import load_hand
+from ahs.sensor.simulate import SimulationSpec, simulate_sequence
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rfit") / "seq"
+    gt = simulate_sequence(out, SimulationSpec(subject_seed=9, motion_seed=4, frames=3, frame_step=4), quiet=True)
+    data = prepare_data(out, n_points=300)
+    model = load_hand("left")
+    kappa = np.asarray(gt["kappa"])
+    theta = np.asarray([f["theta"] for f in gt["frames"]])
+    core = model.rest_vertices(kappa).points
+    truth = FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
+    return out, model, data, truth
+
+
+def _perturbed(truth, seed=3):
+    rng = np.random.default_rng(seed)
+    th = truth.theta.copy()
+    th[:, 6:] += rng.normal(0, np.radians(3.0), th[:, 6:].shape)
+    th[:, 0:3] += rng.normal(0, np.radians(2.0), th[:, 0:3].shape)
+    th[:, 3:6] += rng.normal(0, 0.004, th[:, 3:6].shape)
+    return FitParams(truth.core, truth.kappa * (1 + rng.normal(0, 0.01, truth.kappa.shape)), th, truth.instance)
+
+
+def _posed(model, p, f, level=3):
+    tess = model.tessellation(level)
+    return tess.W @ model.pose(p.theta[f], p.kappa, p.core).points
+
+
+def test_refinement_moves_a_perturbed_pose_back_towards_the_truth(sim):
+    _, model, data, truth = sim
+    start = _perturbed(truth)
+    cfg = RenderConfig(iterations=12, unknowns=("kappa", "theta"))
+    out = RenderFitter(cfg).fit(model, data, start)
+    err = [np.mean(np.linalg.norm(_posed(model, p, f) - _posed(model, truth, f), axis=1))
+           for p in (start, out.params) for f in range(data.n_frames)]
+    before, after = np.mean(err[:3]), np.mean(err[3:])
+    print(f"render refinement: mean vertex error {1e3 * before:.2f} -> {1e3 * after:.2f} mm")
+    assert after < 0.5 * before
+    assert out.energies["total"] < out.extra["render"]["start_energy"]
+    assert out.method == "render" and out.params.theta.shape == truth.theta.shape
+    assert out.history and all(h["stage"] == "render" for h in out.history)
+    r = out.extra["render"]
+    assert r["renders"] >= data.n_frames and 0 < r["bvh_rebuilds"] <= r["renders"]
+
+
+def test_a_tiny_motion_keeps_the_bvh_and_the_depth_is_still_exact(sim):
+    """Below rebuild_px the BVH is kept; the kept-BVH depth equals a fresh render's on
+    the rays that keep their triangle."""
+    _, model, data, truth = sim
+    prob = RenderProblem(model, data, truth, RenderEnergyConfig())
+    st = prob.initial_state(truth)
+    prob.frame_rows(st, 0)
+    th = st.theta.copy()
+    th[0, 6:] += 1e-5
+    st2 = st.replace(theta=th)
+    n0 = prob.counters["rebuilds"]
+    kept = prob.render_frame(st2, 0)[2]
+    assert prob.counters["rebuilds"] == n0
+    prob._cache.clear()
+    prob._rebuilt_uv[0] = None  # force a rebuild
+    fresh = prob.render_frame(st2, 0)[2]
+    assert prob.counters["rebuilds"] == n0 + 1
+    common, ik, jf = np.intersect1d(kept.ray, fresh.ray, return_indices=True)
+    same = kept.triangle[ik] == fresh.triangle[jf]
+    assert same.mean() > 0.95
+    assert np.allclose(kept.depth[ik][same], fresh.depth[jf][same], atol=2e-6)
+
+
+def test_closest_points_agree_with_libigl(sim, rng):
+    _, model, data, truth = sim
+    q = _posed(model, truth, 0)
+    tris = model.tessellation(3).triangles
+    from ahs.fit.render_energy import _vertex_triangles
+
+    vt = _vertex_triangles(tris, len(q))
+    pts = q[rng.choice(len(q), 300)] + rng.normal(0, 0.003, (300, 3))
+    d2, tri, bary = closest_points(pts, q, tris, vt)
+    d2_igl, _, _ = igl.point_mesh_squared_distance(pts, q, tris.astype(np.int64))
+    assert np.allclose(np.sqrt(d2), np.sqrt(d2_igl), atol=1e-9)
+    c = np.einsum("nk,nkd->nd", bary, q[tris[tri]])
+    assert np.allclose(np.sum((c - pts) ** 2, axis=1), d2, atol=1e-12)
+    assert np.all(bary >= -1e-12) and np.allclose(bary.sum(axis=1), 1.0)
+
+
+def test_triangle_supports_reproduce_the_tessellation(rng):
+    model = load_hand("right")
+    tess = model.tessellation(2)
+    cols, w = triangle_supports(tess.W, tess.triangles)
+    X = rng.normal(size=(len(model.template.vertices), 3))
+    q = tess.W @ X
+    got = np.einsum("tks,tsd->tkd", w, X[cols])
+    assert np.allclose(got, q[tess.triangles], atol=1e-12)
+
+
+def test_config_round_trips_and_rejects_bad_values():
+    cfg = RenderConfig(iterations=5, energy=RenderEnergyConfig(stride=2, sigma_px=3.0))
+    assert from_dict(RenderConfig, to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match="unknowns"):
+        RenderConfig(unknowns=("core", "instance"))
+    with pytest.raises(ValueError, match="jacobian"):
+        RenderConfig(jacobian="dense")
+
+
+@pytest.mark.parametrize("method", ["render", "both"])
+def test_fit_cli_methods_write_the_contract_outputs(sim, tmp_path, method):
+    from ahs.cli import main
+
+    seq = sim[0]
+    out = tmp_path / method
+    sets = ["--set", "data.n_points=200", "--set", "render.iterations=3",
+            "--set", "correspondence.stages=[{name='pose',unknowns=['theta','corr'],max_iterations=3}]"]
+    rc = main(["fit", str(seq), "--out", str(out), "--method", method, "--quiet", *sets])
+    assert rc == 0
+    doc = json.loads((out / "result.json").read_text())
+    assert doc["method"] == method
+    assert {"E_d2m_mm", "E_m2d_px", "gt"} <= set(doc["metrics"])
+    assert (out / "rest.ply").is_file() and (out / "control.ply").is_file()
+    assert sorted(p.stem for p in (out / "frames").glob("*.ply")) == list(doc["stems"])
+    assert doc["config"]["render"]["energy"]["stride"] == 4
+    if method == "both":
+        st = doc["metrics"]["stages"]
+        assert set(st) == {"correspondence", "render"}
+        assert st["render"]["metrics"]["E_d2m_mm"] == doc["metrics"]["E_d2m_mm"]
+        assert {h.get("stage") for h in doc["history"]} >= {"render"}
