@@ -191,3 +191,71 @@ def main_render(args: Any) -> int:
           f"{res['triangles']} triangles (level {res['level']})")
     write_json(res, args.json)
     return 0
+
+
+def bench_sample(steps: int = 600, walkers: int = 32, frames: int = 15, quiet: bool = False) -> dict[str, Any]:
+    """Log-probability evaluations per second and effective samples per second of the
+    default posterior (points likelihood, 7 shape parameters) on a simulated sequence
+    at its true parameters (a fit's cost is not part of sampling)."""
+    from ahs.fit.data import prepare_data
+    from ahs.fit.types import FitParams
+    from ahs.infer.diagnostics import diagnose
+    from ahs.infer.likelihood import LikelihoodConfig, make_likelihood
+    from ahs.infer.posterior import find_map, laplace
+    from ahs.infer.sampler import SamplerConfig, run_sampler
+    from ahs.infer.shape_space import NAMES, ShapeSpace
+    from ahs.model.hand import load_hand
+    from ahs.sensor.simulate import SimulationSpec, simulate_sequence
+
+    with tempfile.TemporaryDirectory() as tmp:
+        gt = simulate_sequence(Path(tmp) / "seq", SimulationSpec(subject_seed=2, frames=frames), quiet=True)
+        data = prepare_data(Path(tmp) / "seq", n_points=800)
+        model = load_hand(gt["handedness"])
+        kappa = np.asarray(gt["kappa"])
+        theta = np.asarray([f["theta"] for f in gt["frames"]])
+        core = model.rest_vertices(kappa).points
+        truth = FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
+        space = ShapeSpace.around(model, truth)
+        t0 = time.perf_counter()
+        lik = make_likelihood(space, data, LikelihoodConfig())
+        setup = time.perf_counter() - t0
+
+        def log_post(Z):
+            Z = np.atleast_2d(Z)
+            return lik.log_likelihood(Z) + space.log_prior(Z)
+
+        z = find_map(log_post, space.ndim)
+        _, cov = laplace(log_post, z)
+        rng = np.random.default_rng(0)
+        Z = z + rng.normal(size=(walkers // 2, space.ndim)) * np.sqrt(np.diag(cov))
+        n_calls = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 1.0:
+            log_post(Z)
+            n_calls += 1
+        evals_per_s = n_calls * len(Z) / (time.perf_counter() - t0)
+        cfg = SamplerConfig(walkers=walkers, steps=steps, seed=0, progress=False)
+        t0 = time.perf_counter()
+        run = run_sampler(log_post, z, np.sqrt(np.diag(cov)), cfg, Path(tmp) / "chain.h5", names=NAMES)
+        wall = time.perf_counter() - t0
+        diag = diagnose(run)
+    ess = float(np.min(diag.n_effective))
+    res = {"parameters": len(NAMES), "data_points": int(lik.n_data), "walkers": walkers, "steps": steps,
+           "likelihood_setup_s": setup, "log_prob_evals_per_s": evals_per_s,
+           "sampling_s": wall, "log_prob_evals_per_s_in_run": run.n_log_prob_evals / wall,
+           "min_ess": ess, "ess_per_s": ess / wall, "tau_max": float(diag.tau_max),
+           "acceptance": float(diag.acceptance_mean)}
+    if not quiet:
+        print(f"ahs bench sample: {res['parameters']} shape parameters, {res['data_points']} data points, "
+              f"points likelihood: {evals_per_s:,.0f} log-probability evaluations/s (batches of {walkers // 2}); "
+              f"a run of {walkers} walkers x {steps} steps: {wall:.1f} s "
+              f"({res['log_prob_evals_per_s_in_run']:,.0f} evaluations/s with emcee and HDF5), "
+              f"min ESS {ess:.0f} = {res['ess_per_s']:.1f} effective samples/s, tau_max {diag.tau_max:.1f}",
+              flush=True)
+    return res
+
+
+def main_sample(args: Any) -> int:
+    res = bench_sample(steps=args.steps)
+    write_json(res, args.json)
+    return 0

@@ -77,6 +77,20 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting of the experiment (repeatable)")
 
+    sm = sub.add_parser("sample", help="sample the shape posterior of a fit (writes FIT/posterior/)")
+    sm.add_argument("fit", type=Path, help="a fit folder written by 'ahs fit'")
+    sm.add_argument("--steps", type=int, default=None, help="ensemble steps (default 3000)")
+    sm.add_argument("--walkers", type=int, default=None, help="walkers (default 32)")
+    sm.add_argument("--seed", type=int, default=None, help="seed of the sampler (default 0)")
+    sm.add_argument("--likelihood", default=None, choices=("points", "render"),
+                    help="points (linearised point-to-plane, default) or render (render-and-compare, slow)")
+    sm.add_argument("--temperature", type=float, default=None, help="likelihood temperature (default 1)")
+    sm.add_argument("--seq", type=Path, default=None, help="the fitted sequence, if it has moved")
+    sm.add_argument("--config", type=Path, default=None, help="a TOML file ([sampler], [likelihood])")
+    sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one setting, e.g. likelihood.frames=5 (repeatable)")
+    sm.add_argument("--quiet", action="store_true", help="no progress lines")
+
     b = sub.add_parser("bench", help="speed measurements")
     bsub = b.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
     br = bsub.add_parser("render", help="one render-and-compare frame-iteration against one BVH build")
@@ -89,6 +103,9 @@ def _build_parser() -> argparse.ArgumentParser:
     br.add_argument("--jacobian", default="auto", choices=("auto", "explicit", "operator"),
                     help="Jacobian form timed (default auto: what the fitter uses at that resolution)")
     br.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    bs = bsub.add_parser("sample", help="log-probability evaluations and effective samples per second")
+    bs.add_argument("--steps", type=int, default=600, help="ensemble steps of the timed run (default 600)")
+    bs.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
 
     d = sub.add_parser("demo", help="the main job on the built-in template")
     d.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
@@ -176,6 +193,32 @@ def _demo(args: argparse.Namespace) -> int:
     return run_demo(args.out)
 
 
+def _sample(args: argparse.Namespace) -> int:
+    from ahs.config import load_config
+    from ahs.infer.posterior import PosteriorConfig, run_posterior
+
+    sets = list(args.overrides)
+    for opt, key in (("steps", "sampler.steps"), ("walkers", "sampler.walkers"), ("seed", "sampler.seed"),
+                     ("likelihood", "likelihood.kind"), ("temperature", "likelihood.temperature")):
+        v = getattr(args, opt)
+        if v is not None:
+            sets.append(f"{key}={v!r}" if isinstance(v, str) else f"{key}={v}")
+    cfg = load_config(PosteriorConfig, args.config, sets)
+    doc = run_posterior(args.fit, cfg, quiet=args.quiet, seq_path=args.seq)
+    sd = ", ".join(f"{k} {v['mcmc']['sd']:.2f}" for k, v in doc["quantities"].items())
+    print(f"ahs: wrote {args.fit}/posterior: {doc['iterations']} steps, tau_max {doc['tau_max']:.1f}, "
+          f"posterior sd (mm): {sd}")
+    return 0
+
+
+def _bench_sample(args: argparse.Namespace) -> int:
+    from ahs.bench import main_sample
+
+    if args.steps < 50:
+        raise InputError("--steps must be at least 50")
+    return main_sample(args)
+
+
 def _bench_render(args: argparse.Namespace) -> int:
     from ahs.bench import main_render
 
@@ -196,6 +239,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("run", None): _run,
         ("demo", None): _demo,
         ("bench", "render"): _bench_render,
+        ("bench", "sample"): _bench_sample,
+        ("sample", None): _sample,
     }
     key = (args.command, getattr(args, "model_command", None) or getattr(args, "bench_command", None))
     try:

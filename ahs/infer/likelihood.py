@@ -1,0 +1,197 @@
+"""Log-likelihoods of the shape ``z`` (:mod:`ahs.infer.shape_space`) given the depth data.
+
+Poses are held at the fitted values (the posterior is over the shape).  Two
+likelihoods, both robust (Cauchy, the fitters' kernel: ``rho(x) = log(1 + x)`` is the
+negative log-density of a Student-t with one degree of freedom, so ``log L = -T sum
+rho`` is a proper robust likelihood) and both tempered by ``T`` (below):
+
+``points`` (default, cheap)
+    the correspondence fitter's data term, point-to-plane: each data point x_n
+    against its closest point on the fitted surface, ``r_n = n_n . (x_n - S(u_n; X_f(z)))``
+    (cm), with the correspondence (face, uv) and normal fixed at the fit.  ``S`` is
+    linear in the control mesh, and ``X_f(z)`` is linearised in ``z`` about the fit
+    (the posterior is about 1 % wide; :meth:`PointLikelihood.linearisation_error`
+    reports the second-order residual, tests bound it), so an evaluation is one small
+    matrix product and walkers are batched for free.
+``render``
+    the render-and-compare data terms (:mod:`ahs.fit.render_energy`: truncated depth,
+    missed points, silhouette) of the shape posed at the fitted poses, rendered for
+    every evaluation (exact, far slower: one BVH build per frame per evaluation).
+
+Temperature (correlated pixels)
+-------------------------------
+Depth pixels are not independent: the sensor's lateral noise and the smooth surface
+correlate neighbours, and model error is correlated over whole regions, so a product
+over thousands of pixels is far too confident.  Both likelihoods use the fitters'
+per-frame data weight (a frame counts as ``points_equivalent`` points) times a
+temperature ``T``: ``log L = -T sum_frames w_f sum_n rho``.  ``T = 1`` treats those
+points as independent; the calibration study (``experiments/uncertainty_study.toml``)
+measures the coverage this gives.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ahs.fit.types import FitData
+from ahs.infer.shape_space import ShapeSpace
+from ahs.model import loop
+
+__all__ = ["LikelihoodConfig", "PointLikelihood", "RenderLikelihood", "make_likelihood"]
+
+
+@dataclass(frozen=True)
+class LikelihoodConfig:
+    """Settings of the likelihood.
+
+    Attributes:
+        kind: "points" or "render".
+        sigma: Cauchy width, cm (points: the supplement's sigma_x 0.3; render: the
+            render fitter's sigma_depth is used instead).
+        temperature: T (see the module docstring).
+        points_equivalent: each frame counts as this many independent points.
+        frames: use at most this many frames (evenly spaced; 0 = all); the render
+            likelihood's cost is proportional.
+        render_stride: pixel stride of the render likelihood.
+        fd_step: step of the finite differences that linearise the points likelihood.
+    """
+
+    kind: str = "points"
+    sigma: float = 0.3
+    temperature: float = 1.0
+    points_equivalent: float = 800.0
+    frames: int = 0
+    render_stride: int = 8
+    fd_step: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("points", "render"):
+            raise ValueError(f"likelihood kind must be 'points' or 'render', got {self.kind!r}")
+        if not (self.sigma > 0 and self.temperature > 0 and self.points_equivalent > 0 and self.fd_step > 0):
+            raise ValueError("sigma, temperature, points_equivalent and fd_step must be positive")
+        if self.frames < 0 or self.render_stride < 1:
+            raise ValueError("frames must be >= 0 and render_stride >= 1")
+
+
+def _frames(n: int, k: int) -> np.ndarray:
+    if k <= 0 or k >= n:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, k)).astype(np.int64))
+
+
+class PointLikelihood:
+    """The linearised point-to-plane likelihood (see the module docstring).
+
+    Args:
+        space: the shape space around the fit.
+        data: the fitted frames (their subsampled points are the data).
+        cfg: settings.
+    """
+
+    def __init__(self, space: ShapeSpace, data: FitData, cfg: LikelihoodConfig = LikelihoodConfig()):
+        from ahs.fit.correspondence import closest_correspondences, project_to_surface
+
+        self.space, self.cfg = space, cfg
+        model = space.model
+        patches = model.patches
+        tess = model.tessellation(3)
+        L = 100.0  # cm per metre, as the fitters' residuals
+        z0 = np.zeros(space.ndim)
+        h = cfg.fd_step
+        r0, J, H2, wts = [], [], [], []
+        self.frame_ids = _frames(data.n_frames, cfg.frames)
+        for f in self.frame_ids:
+            fr = data.frames[f]
+            X = space.posed_control(z0, f)
+            fi, uv, _ = closest_correspondences(patches, tess, X, fr.points)
+            fi, uv = project_to_surface(patches, X, fr.points, fi, uv)
+            B = loop.basis_matrix(patches, fi, uv)  # (N, M)
+            s = loop.evaluate(patches, fi, uv, X)
+            n = s.normals
+            base = L * np.sum(n * (fr.points - B @ X), axis=1)
+            cols, second = [], []
+            for k in range(space.ndim):
+                e = np.zeros(space.ndim)
+                e[k] = h
+                Sp = B @ space.posed_control(e, f)
+                Sm = B @ space.posed_control(-e, f)
+                rp = L * np.sum(n * (fr.points - Sp), axis=1)
+                rm = L * np.sum(n * (fr.points - Sm), axis=1)
+                cols.append((rp - rm) / (2 * h))
+                second.append((rp - 2 * base + rm) / (h * h))
+            r0.append(base)
+            J.append(np.stack(cols, axis=1))
+            H2.append(np.stack(second, axis=1))
+            wts.append(np.full(len(base), cfg.points_equivalent / max(len(base), 1)))
+        self.r0 = np.concatenate(r0)  # (N,)
+        self.J = np.concatenate(J)  # (N, d)
+        self.second = np.concatenate(H2)  # (N, d) diagonal second derivatives (for the error check)
+        self.w = np.concatenate(wts)  # (N,)
+
+    @property
+    def n_data(self) -> int:
+        return len(self.r0)
+
+    def residuals(self, Z: np.ndarray) -> np.ndarray:
+        """(n, N) residuals (cm) for Z (n, d)."""
+        return self.r0[None, :] + np.atleast_2d(Z) @ self.J.T
+
+    def log_likelihood(self, Z: np.ndarray) -> np.ndarray:
+        """(n,) log-likelihood of Z (n, d)."""
+        R = self.residuals(Z)
+        x = (R / self.cfg.sigma) ** 2
+        return -self.cfg.temperature * (np.log1p(x) @ self.w)
+
+    def gauss_newton(self, z: np.ndarray) -> np.ndarray:
+        """(d, d) Gauss-Newton Hessian of ``-log L`` at z (Cauchy IRLS weights)."""
+        r = self.residuals(z)[0]
+        s2 = self.cfg.sigma ** 2
+        wt = self.cfg.temperature * self.w * 2.0 / (s2 + r * r)  # d2/dr2 of log(1 + r^2/s2), GN part
+        return (self.J * wt[:, None]).T @ self.J
+
+    def linearisation_error(self, z: np.ndarray) -> float:
+        """Largest second-order residual change at z relative to the first-order one."""
+        z = np.asarray(z, dtype=np.float64)
+        first = np.abs(self.J @ z)
+        second = 0.5 * np.abs(self.second @ (z * z))
+        return float(np.max(second) / max(np.max(first), 1e-300))
+
+
+class RenderLikelihood:
+    """The render-and-compare data terms at fixed poses (exact, one render per frame)."""
+
+    def __init__(self, space: ShapeSpace, data: FitData, cfg: LikelihoodConfig = LikelihoodConfig()):
+        import dataclasses
+
+        from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
+        from ahs.fit.types import FitData as _FD
+
+        self.space, self.cfg = space, cfg
+        self.frame_ids = _frames(data.n_frames, cfg.frames)
+        sub = _FD(data.intrinsics, data.handedness, tuple(data.frames[f] for f in self.frame_ids),
+                  data.skipped, data.source)
+        fit = space.fit
+        init = dataclasses.replace(fit, theta=fit.theta[self.frame_ids], instance=fit.instance[self.frame_ids])
+        ecfg = RenderEnergyConfig(stride=cfg.render_stride, points_equivalent=cfg.points_equivalent,
+                                  rebuild_px=0.0)
+        self.problem = RenderProblem(space.model, sub, init, ecfg, active=("kappa", "theta"))
+        self.theta = init.theta
+
+    def log_likelihood(self, Z: np.ndarray) -> np.ndarray:
+        from ahs.fit.energy import State
+
+        out = []
+        for z in np.atleast_2d(Z):
+            st = State(self.space.core(z), self.space.kappa(z), self.theta, None,
+                       np.zeros(0, np.int64), np.zeros((0, 2)))
+            ev = self.problem.evaluate(st, False)
+            data = sum(ev["terms"][t] for t in ("depth", "points", "silhouette"))
+            out.append(-self.cfg.temperature * data)
+        return np.asarray(out)
+
+
+def make_likelihood(space: ShapeSpace, data: FitData, cfg: LikelihoodConfig):
+    """The likelihood of ``cfg.kind``."""
+    return PointLikelihood(space, data, cfg) if cfg.kind == "points" else RenderLikelihood(space, data, cfg)

@@ -1,0 +1,258 @@
+"""``ahs sample FIT``: the posterior over the shape of a fit, written to ``FIT/posterior/``.
+
+Stages (each announced on stderr):
+
+1. read the fit and its sequence, rebuild the fitted data (same subsample);
+2. the likelihood (:mod:`ahs.infer.likelihood`) in the shape space around the fit
+   (:mod:`ahs.infer.shape_space`), with its prior;
+3. the maximum a posteriori shape and a **Laplace** approximation there (the inverse
+   Hessian of ``-log p`` by central differences; Tkach et al. 2017's fast comparator);
+4. emcee from a ball around the MAP scaled by the Laplace sd
+   (:func:`ahs.infer.sampler.run_sampler`; the HDF5 chain resumes a killed run);
+5. diagnostics (tau, acceptance, ESS, split R-hat), burn-in and thinning from tau, and
+   the outputs:
+
+``posterior/chain.h5`` (the chain), ``posterior.nc`` (ArviZ InferenceData),
+``summary.json`` (per parameter and per derived quantity: mean, sd, 5/50/95 %
+quantiles, tau, ESS, R-hat; the Laplace comparator; against the ground truth when the
+sequence has ``gt/``), ``corner.png`` (the derived quantities, mm) and
+``surface_sd.ply`` (the rest limit surface coloured by the per-vertex posterior
+standard deviation, mm; also stored as a vertex property ``sd_mm``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ahs.errors import InputError
+from ahs.infer.likelihood import LikelihoodConfig, make_likelihood
+from ahs.infer.sampler import SamplerConfig
+from ahs.infer.shape_space import NAMES, QUANTITY_NAMES, ShapeSpace, quantities_from_lengths
+
+__all__ = ["PosteriorConfig", "run_posterior", "laplace", "find_map"]
+
+
+@dataclass(frozen=True)
+class PosteriorConfig:
+    """Settings of ``ahs sample`` (TOML sections ``[sampler]``, ``[likelihood]``).
+
+    Attributes:
+        sampler: walkers, steps, seed, ...
+        likelihood: kind, temperature, ...
+        surface_samples: posterior draws used for the surface standard deviation.
+    """
+
+    sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(walkers=32, steps=3000))
+    likelihood: LikelihoodConfig = field(default_factory=LikelihoodConfig)
+    surface_samples: int = 200
+
+
+def _log(msg: str, quiet: bool) -> None:
+    if not quiet:
+        print(f"ahs sample: {msg}", file=sys.stderr, flush=True)
+
+
+def find_map(log_post, ndim: int) -> np.ndarray:
+    """The maximum of ``log_post`` ((n, d) -> (n,)) from z = 0 (L-BFGS, numerical gradient)."""
+    from scipy.optimize import minimize
+
+    res = minimize(lambda z: -float(log_post(z[None])[0]), np.zeros(ndim), method="L-BFGS-B",
+                   options={"maxiter": 200})
+    return np.asarray(res.x, dtype=np.float64)
+
+
+def laplace(log_post, z: np.ndarray, step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Laplace approximation at z: (mean z, covariance = inverse Hessian of -log p).
+
+    The Hessian is from central differences (all (d+1)(d+2)/2 stencils in one batched
+    call); a non-positive-definite Hessian raises FloatingPointError.
+    """
+    d = len(z)
+    pts = [z]
+    E = np.eye(d) * step
+    for i in range(d):
+        pts += [z + E[i], z - E[i]]
+        for j in range(i + 1, d):
+            pts += [z + E[i] + E[j], z + E[i] - E[j], z - E[i] + E[j], z - E[i] - E[j]]
+    f = -np.asarray(log_post(np.array(pts)), dtype=np.float64)
+    H = np.zeros((d, d))
+    f0, k = f[0], 1
+    idx = {}
+    for i in range(d):
+        idx[(i, "+")], idx[(i, "-")] = k, k + 1
+        k += 2
+        for j in range(i + 1, d):
+            idx[(i, j)] = k
+            k += 4
+    for i in range(d):
+        H[i, i] = (f[idx[(i, "+")]] - 2 * f0 + f[idx[(i, "-")]]) / step ** 2
+        for j in range(i + 1, d):
+            a = idx[(i, j)]
+            H[i, j] = H[j, i] = (f[a] - f[a + 1] - f[a + 2] + f[a + 3]) / (4 * step ** 2)
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        raise FloatingPointError("the Hessian of -log p at the MAP is not positive definite") from None
+    Li = np.linalg.inv(L)
+    return z.copy(), Li.T @ Li
+
+
+def _stats(x: np.ndarray) -> dict[str, float]:
+    q05, q25, q50, q75, q95 = np.quantile(x, [0.05, 0.25, 0.5, 0.75, 0.95])
+    return {"mean": float(np.mean(x)), "sd": float(np.std(x, ddof=1)), "q05": float(q05), "q25": float(q25),
+            "q50": float(q50), "q75": float(q75), "q95": float(q95)}
+
+
+def _truth(seq_path: Path, bone_names) -> np.ndarray | None:
+    p = seq_path / "gt" / "params.json"
+    if not p.is_file():
+        return None
+    gt = json.loads(p.read_text())
+    return quantities_from_lengths(np.asarray(gt["bone_lengths_mm"], dtype=np.float64), bone_names)
+
+
+def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(), quiet: bool = False,
+                  seq_path: str | Path | None = None) -> dict[str, Any]:
+    """Sample the shape posterior of the fit in ``fit_dir``; returns summary.json's content."""
+    from ahs.fit.data import prepare_data
+    from ahs.fit.result import read_fit
+    from ahs.infer.diagnostics import diagnose, posterior_samples, summary, to_inference_data, write_netcdf
+    from ahs.infer.sampler import run_sampler
+    from ahs.io.atomic import write_json
+    from ahs.model.hand import load_hand
+
+    t0 = time.perf_counter()
+    fit = read_fit(fit_dir)
+    seq = Path(seq_path) if seq_path is not None else Path(str(fit.raw.get("sequence", "")))
+    if not seq.is_dir():
+        raise InputError(f"the fitted sequence {seq} is not there (pass --seq)", Path(fit_dir) / "result.json")
+    dcfg = fit.config.get("data", {})
+    data = prepare_data(seq, n_points=int(dcfg.get("n_points", 800)), seed=int(dcfg.get("seed", 0)))
+    if data.stems != fit.stems:
+        raise InputError(f"the sequence's frames {list(data.stems)} are not the fitted ones {list(fit.stems)}",
+                         seq)
+    model = load_hand(fit.handedness)
+    space = ShapeSpace.around(model, fit.params)
+    _log(f"{fit.path}: {data.n_frames} frames, {len(NAMES)} shape parameters, {cfg.likelihood.kind} likelihood, "
+         f"temperature {cfg.likelihood.temperature:g}", quiet)
+    lik = make_likelihood(space, data, cfg.likelihood)
+
+    def log_post(Z: np.ndarray) -> np.ndarray:
+        Z = np.atleast_2d(Z)
+        return lik.log_likelihood(Z) + space.log_prior(Z)
+
+    t1 = time.perf_counter()
+    z_map = find_map(log_post, space.ndim)
+    mean_l, cov_l = laplace(log_post, z_map)
+    sd_l = np.sqrt(np.diag(cov_l))
+    t2 = time.perf_counter()
+    _log(f"MAP and Laplace in {t2 - t1:.1f} s; Laplace sd {np.array2string(sd_l, precision=4)}", quiet)
+    out = Path(fit_dir) / "posterior"
+    out.mkdir(parents=True, exist_ok=True)
+    scfg = cfg.sampler
+    run = run_sampler(log_post, z_map, sd_l, scfg, out / "chain.h5", names=NAMES, vectorize=True)
+    t3 = time.perf_counter()
+    diag = diagnose(run, scfg.min_tau_multiple)
+    for w in diag.warnings:
+        _log(f"warning: {w}", False)
+    flat = posterior_samples(run, diag)
+    doc = summary(run, diag, NAMES)
+    q_mcmc = space.quantities(flat)
+    rng = np.random.default_rng(scfg.seed)
+    draws_l = rng.multivariate_normal(mean_l, cov_l, size=min(4000, max(len(flat), 500)))
+    q_lap = space.quantities(draws_l)
+    truth = _truth(seq, model.template.bone_names)
+    doc["quantities"] = {}
+    for k, name in enumerate(QUANTITY_NAMES):
+        entry = {"mcmc": _stats(q_mcmc[:, k]), "laplace": _stats(q_lap[:, k]),
+                 "fit": float(space.quantities(np.zeros(space.ndim))[k])}
+        if truth is not None:
+            entry["truth"] = float(truth[k])
+            for tag, q in (("mcmc", q_mcmc[:, k]), ("laplace", q_lap[:, k])):
+                lo50, hi50, lo90, hi90 = np.quantile(q, [0.25, 0.75, 0.05, 0.95])
+                entry[tag]["in50"] = bool(lo50 <= truth[k] <= hi50)
+                entry[tag]["in90"] = bool(lo90 <= truth[k] <= hi90)
+        doc["quantities"][name] = entry
+    doc["laplace"] = {"mean": mean_l.tolist(), "sd": sd_l.tolist(), "cov": cov_l.tolist()}
+    doc["map"] = z_map.tolist()
+    doc["names"] = list(NAMES)
+    doc["likelihood"] = {"kind": cfg.likelihood.kind, "temperature": cfg.likelihood.temperature,
+                         "frames": [fit.stems[f] for f in lik.frame_ids]}
+    if hasattr(lik, "linearisation_error"):
+        doc["likelihood"]["linearisation_error_at_3sd"] = lik.linearisation_error(3 * sd_l)
+    doc["timings"] = {"setup_s": t1 - t0, "map_laplace_s": t2 - t1, "sampling_s": t3 - t2}
+    idata = to_inference_data(run, diag, NAMES)
+    write_netcdf(idata, out / "posterior.nc")
+    _corner(q_mcmc, q_lap, truth, out / "corner.png")
+    _surface_sd(model, space, flat, cfg.surface_samples, scfg.seed, out / "surface_sd.ply", doc)
+    write_json(out / "summary.json", doc)
+    _log(f"{run.iterations} steps x {run.walkers} walkers, tau_max {diag.tau_max:.1f}, acceptance "
+         f"{diag.acceptance_mean:.2f}; wrote {out}", quiet)
+    return doc
+
+
+def _corner(q: np.ndarray, ql: np.ndarray, truth: np.ndarray | None, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ahs.io.atomic import atomic_path
+
+    d = q.shape[1]
+    fig, axes = plt.subplots(d, d, figsize=(2.0 * d, 2.0 * d), squeeze=False)
+    for i in range(d):
+        for j in range(d):
+            ax = axes[i, j]
+            if j > i:
+                ax.axis("off")
+                continue
+            if i == j:
+                ax.hist(q[:, i], bins=40, density=True, color="#4477aa", alpha=0.8, label="MCMC")
+                ax.hist(ql[:, i], bins=40, density=True, histtype="step", color="#ee6677", label="Laplace")
+                if truth is not None:
+                    ax.axvline(truth[i], color="k", lw=1, label="truth")
+                ax.set_yticks([])
+            else:
+                ax.plot(q[:, j], q[:, i], ",", color="#4477aa", alpha=0.3)
+                if truth is not None:
+                    ax.plot(truth[j], truth[i], "k+", ms=8)
+            if i == d - 1:
+                ax.set_xlabel(QUANTITY_NAMES[j].replace("_mm", " (mm)"), fontsize=7)
+            if j == 0 and i > 0:
+                ax.set_ylabel(QUANTITY_NAMES[i].replace("_mm", " (mm)"), fontsize=7)
+            ax.tick_params(labelsize=6)
+    axes[0, 0].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.05, 1.0))
+    fig.suptitle("Shape posterior: digit lengths and mean metacarpal length (mm); "
+                 "blue MCMC, red Laplace, black truth", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def _surface_sd(model, space: ShapeSpace, flat: np.ndarray, n: int, seed: int, path: Path, doc: dict) -> None:
+    import matplotlib
+
+    from ahs.io.ply import write_ply
+
+    tess = model.tessellation(3)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(flat), size=min(n, len(flat)), replace=False)
+    surf = np.stack([tess.W @ space.core(flat[i]) for i in pick])  # (n, P, 3)
+    sd_mm = 1e3 * np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=2), axis=0))
+    mean = surf.mean(axis=0)
+    # matplotlib's colormaps are defined in sRGB: the bytes are display values.
+    top = max(float(np.percentile(sd_mm, 99)), 1e-9)
+    rgb = matplotlib.colormaps["viridis"](np.clip(sd_mm / top, 0, 1))[:, :3]
+    write_ply(path, mean, tess.triangles, colors=np.round(255 * rgb).astype(np.uint8),
+              scalars={"sd_mm": sd_mm}, comment=f"rest pose; colour: posterior sd 0..{top:.3f} mm (viridis)")
+    doc["surface_sd_mm"] = {"mean": float(sd_mm.mean()), "p95": float(np.percentile(sd_mm, 95)),
+                            "max": float(sd_mm.max()), "samples": int(len(pick))}

@@ -1,0 +1,145 @@
+"""The shape space, the likelihoods, the Laplace comparator and ``ahs sample`` end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ahs.fit.data import prepare_data
+from ahs.fit.types import FitOutcome, FitParams
+from ahs.infer.likelihood import LikelihoodConfig, PointLikelihood
+from ahs.infer.posterior import PosteriorConfig, laplace, run_posterior
+from ahs.infer.sampler import SamplerConfig
+from ahs.infer.shape_space import NAMES, ShapeSpace, group_matrix, quantities_from_lengths
+from ahs.model import kinematics as kin
+from ahs.model.hand import load_hand
+from ahs.sensor.simulate import SimulationSpec, simulate_sequence
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """A simulated sequence and a 'fit' at the true pose and bone lengths (written as a
+    fit folder, so that ``ahs sample`` reads it like any other)."""
+    from ahs.fit.result import compute_metrics, write_fit
+
+    root = tmp_path_factory.mktemp("post")
+    seq = root / "seq"
+    gt = simulate_sequence(seq, SimulationSpec(subject_seed=12, motion_seed=1, frames=4, frame_step=6), quiet=True)
+    data = prepare_data(seq, n_points=300)
+    model = load_hand("left")
+    kappa = np.asarray(gt["kappa"])
+    theta = np.asarray([f["theta"] for f in gt["frames"]])
+    core = model.rest_vertices(kappa).points
+    params = FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
+    outcome = FitOutcome("correspondence", params, {"total": 0.0}, [], {}, {"data": {"n_points": 300, "seed": 0}})
+    fit = root / "fit"
+    write_fit(fit, outcome, model, data, compute_metrics(model, params, data))
+    return seq, fit, model, data, params, gt
+
+
+def test_shape_space_is_the_fit_at_zero_and_moves_the_groups(case):
+    _, _, model, _, params, _ = case
+    sp_ = ShapeSpace.around(model, params)
+    z0 = np.zeros(len(NAMES))
+    assert np.allclose(sp_.kappa(z0), params.kappa) and np.allclose(sp_.core(z0), params.core)
+    G = group_matrix(model.template.bone_names)
+    assert G[0, 0] == 1 and G[1, :].sum() == 0  # the wrist moves with no group
+    assert np.all(G[1:].sum(axis=1) <= 1) and G.sum() == 1 + (model.n_bones - 1)
+    z = z0.copy()
+    z[3] = 0.05  # digit3 (middle finger) 5 % longer
+    q0, q1 = sp_.quantities(z0), sp_.quantities(z)
+    assert q1[2] == pytest.approx(q0[2] * np.exp(0.05), rel=1e-6)
+    assert np.allclose(np.delete(q1, 2), np.delete(q0, 2))
+    h, t = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), params.kappa)
+    L = 1e3 * np.linalg.norm(t.points - h.points, axis=1)
+    assert np.allclose(quantities_from_lengths(L, model.template.bone_names), q0)
+
+
+def test_linearised_points_likelihood_matches_the_exact_residuals(case):
+    from ahs.model import loop
+
+    _, _, model, data, params, _ = case
+    sp_ = ShapeSpace.around(model, params)
+    lik = PointLikelihood(sp_, data, LikelihoodConfig())
+    z = np.array([0.01, -0.02, 0.015, 0.01, -0.01, 0.02, 0.01])
+    # Exact: re-pose at z with the same correspondences (rebuilt here from the basis).
+    from ahs.fit.correspondence import closest_correspondences, project_to_surface
+
+    exact = []
+    for f in lik.frame_ids:
+        X0 = sp_.posed_control(np.zeros(7), f)
+        pts = data.frames[f].points
+        fi, uv, _ = closest_correspondences(model.patches, model.tessellation(3), X0, pts)
+        fi, uv = project_to_surface(model.patches, X0, pts, fi, uv)
+        n = loop.evaluate(model.patches, fi, uv, X0).normals
+        B = loop.basis_matrix(model.patches, fi, uv)
+        exact.append(100.0 * np.sum(n * (pts - B @ sp_.posed_control(z, f)), axis=1))
+    exact = np.concatenate(exact)
+    lin = lik.residuals(z[None])[0]
+    change = np.abs(exact - lik.r0).max()
+    assert change > 0.05  # the step matters (cm)
+    assert np.abs(lin - exact).max() < 0.02 * change
+    assert lik.linearisation_error(z) < 0.05
+    ll = lik.log_likelihood(np.stack([np.zeros(7), z]))
+    assert ll.shape == (2,) and ll[0] > ll[1]
+
+
+def test_laplace_recovers_a_gaussian_covariance(rng):
+    A = rng.normal(size=(4, 4))
+    C = A @ A.T + 0.5 * np.eye(4)
+    P = np.linalg.inv(C)
+    mu = rng.normal(size=4)
+
+    def log_post(Z):
+        D = np.atleast_2d(Z) - mu
+        return -0.5 * np.einsum("ni,ij,nj->n", D, P, D)
+
+    m, cov = laplace(log_post, mu, step=1e-3)
+    assert np.allclose(cov, C, rtol=1e-5, atol=1e-7)
+
+
+def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
+    from ahs.cli import main
+    from ahs.io.ply import read_ply
+
+    _, fit, _, _, _, _ = case
+    rc = main(["sample", str(fit), "--steps", "150", "--walkers", "16", "--quiet"])
+    assert rc == 0
+    post = fit / "posterior"
+    for name in ("chain.h5", "posterior.nc", "summary.json", "corner.png", "surface_sd.ply"):
+        assert (post / name).is_file(), name
+    doc = json.loads((post / "summary.json").read_text())
+    assert set(doc["parameters"]) == set(NAMES)
+    assert doc["iterations"] == 150 and doc["walkers"] == 16
+    for q in doc["quantities"].values():
+        assert q["mcmc"]["q05"] <= q["mcmc"]["q50"] <= q["mcmc"]["q95"]
+        assert q["laplace"]["sd"] > 0 and "truth" in q and isinstance(q["mcmc"]["in90"], bool)
+    ply = read_ply(post / "surface_sd.ply")
+    assert ply.colors is not None and "sd_mm" in ply.scalars and np.all(ply.scalars["sd_mm"] >= 0)
+    import arviz as az
+
+    idata = az.from_netcdf(post / "posterior.nc")
+    assert set(NAMES) <= set(idata.posterior.data_vars) or "theta" in idata.posterior.data_vars
+    # Asking again for the same length does no new steps.
+    rc = main(["sample", str(fit), "--steps", "150", "--walkers", "16", "--quiet"])
+    assert rc == 0
+    assert json.loads((post / "summary.json").read_text())["n_log_prob_evals"] == doc["n_log_prob_evals"]
+
+
+def test_ahs_sample_rejects_a_folder_that_is_not_a_fit(tmp_path, capsys):
+    from ahs.cli import main
+
+    rc = main(["sample", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("ahs: error:") and len(err.strip().splitlines()) == 1
+
+
+def test_posterior_config_validates():
+    with pytest.raises(ValueError, match="kind"):
+        LikelihoodConfig(kind="pixels")
+    with pytest.raises(ValueError):
+        LikelihoodConfig(temperature=0.0)
+    assert PosteriorConfig().sampler.walkers >= 2 * len(NAMES)
+    assert isinstance(PosteriorConfig().sampler, SamplerConfig)
