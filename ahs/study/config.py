@@ -30,7 +30,7 @@ from typing import Any
 from ahs.config import apply_overrides, from_dict, read_toml
 from ahs.errors import InputError
 
-KINDS = ("convergence",)
+KINDS = ("convergence", "calibration")
 
 
 @dataclass(frozen=True)
@@ -54,10 +54,13 @@ class ExperimentConfig:
         name: output folder name under ``outputs/``.
         kind: what the study computes (one of :data:`KINDS`).
         description: one sentence for the report.
-        methods: fitting variants compared (for ``convergence``: "lifted", "icp").
+        methods: fitting variants compared (for ``convergence``: "lifted", "icp"; for
+            ``calibration`` the fit method, e.g. "both").
         simulate: the simulated sequences.
         fit: FitConfig settings as nested tables (validated when the study runs).
         iterations: LM iterations of the compared fits (convergence study).
+        sample: PosteriorConfig settings as nested tables (``[sample.sampler]``,
+            ``[sample.likelihood]``; calibration study).
         parent: the parent file this one extends (recorded, already applied).
         smoke: overrides for the test-suite size.
     """
@@ -69,6 +72,7 @@ class ExperimentConfig:
     simulate: SimulateSection = field(default_factory=SimulateSection)
     fit: dict = field(default_factory=dict)
     iterations: int = 40
+    sample: dict = field(default_factory=dict)
     parent: str | None = None
     smoke: dict = field(default_factory=dict)
 

@@ -48,3 +48,33 @@ def convergence_figure(curves: dict[str, list[dict[str, Any]]], path: str | Path
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def calibration_figure(coverage: dict[str, Any], path: str | Path) -> Path:
+    """Empirical coverage of the true quantities against the nominal level of the
+    central interval, for the MCMC posterior and the Laplace approximation.
+
+    Args:
+        coverage: tag ("mcmc", "laplace") -> {"curve": {"levels", "coverage"}, "n"}.
+        path: PNG to write.
+    """
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(5, 5), constrained_layout=True)
+    ax.plot([0, 1], [0, 1], color="0.5", lw=1, ls="--", label="perfect calibration")
+    colours = {"mcmc": "#0072B2", "laplace": "#D55E00"}
+    labels = {"mcmc": "MCMC (emcee)", "laplace": "Laplace (Gauss-Newton at the MAP)"}
+    for tag, c in sorted(coverage.items()):
+        cur = c.get("curve", {})
+        if cur.get("coverage"):
+            ax.plot(cur["levels"], cur["coverage"], "o-", color=colours.get(tag), ms=4,
+                    label=f"{labels.get(tag, tag)} (n = {c.get('n', 0)})")
+    ax.set_xlabel("nominal level of the central interval")
+    ax.set_ylabel("fraction of true values inside")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Calibration of the shape posterior (digit and palm lengths)", fontsize=10)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ahs import __version__
 from ahs.config import to_dict
 from ahs.io.atomic import write_json
@@ -54,13 +56,22 @@ def task_simulate(out: str, spec: dict[str, Any]) -> str:
     return out
 
 
-def task_fit(seq: str, out: str, fit: dict[str, Any], overrides: list[str]) -> str:
+def task_fit(seq: str, out: str, fit: dict[str, Any], overrides: list[str],
+             method: str = "correspondence") -> str:
     from ahs.config import apply_overrides, from_dict
     from ahs.fit.run import FitConfig, run_fit
 
     cfg = from_dict(FitConfig, apply_overrides(fit, overrides), where="experiment fit")
-    run_fit(seq, out, "correspondence", cfg, quiet=True)
+    run_fit(seq, out, method, cfg, quiet=True)
     return out
+
+
+def task_sample(fit: str, sample: dict[str, Any]) -> str:
+    from ahs.config import from_dict
+    from ahs.infer.posterior import PosteriorConfig, run_posterior
+
+    run_posterior(fit, from_dict(PosteriorConfig, sample, where="experiment sample"), quiet=True)
+    return fit
 
 
 def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool = False) -> None:
@@ -133,7 +144,90 @@ def summarise_convergence(cfg: ExperimentConfig, root: Path) -> dict[str, Any]:
     return summary
 
 
-KIND_TASKS = {"convergence": (convergence_tasks, summarise_convergence)}
+def calibration_tasks(cfg: ExperimentConfig, root: Path) -> list[Task]:
+    """Per subject: simulate, fit (``methods[0]``), sample the shape posterior."""
+    tasks = []
+    s = cfg.simulate
+    method = cfg.methods[0] if cfg.methods else "both"
+    sample = dict(cfg.sample)
+    sample.setdefault("sampler", {})
+    sample["sampler"] = {**sample["sampler"], "progress": False}
+    for seed in s.subject_seeds:
+        for hand in s.hands:
+            sid = f"s{seed}_{hand}"
+            seq = root / "sequences" / sid
+            fit = root / "fits" / sid
+            tasks.append(Task(f"simulate {sid}", task_simulate, {
+                "out": str(seq),
+                "spec": {"subject_seed": seed, "motion_seed": s.motion_seed, "frames": s.frames,
+                         "sensor": s.sensor, "hand": hand, "noise": s.noise, "background": s.background},
+            }, seq))
+            tasks.append(Task(f"fit {sid}", task_fit, {"seq": str(seq), "out": str(fit), "fit": cfg.fit,
+                                                      "overrides": [], "method": method},
+                              fit, after=(f"simulate {sid}",)))
+            tasks.append(Task(f"sample {sid}", task_sample, {"fit": str(fit), "sample": sample},
+                              fit / "posterior" / "summary.json", after=(f"fit {sid}",)))
+    return tasks
+
+
+def summarise_calibration(cfg: ExperimentConfig, root: Path) -> dict[str, Any]:
+    """Coverage of the true derived quantities by the posterior's central intervals
+    (MCMC and Laplace), per quantity and pooled, and a calibration curve."""
+    from ahs.study.figures import calibration_figure
+
+    levels = np.round(np.arange(0.1, 1.0, 0.1), 2)
+    per: dict[str, dict[str, list[float]]] = {}
+    runs = []
+    for fit_dir in sorted((root / "fits").iterdir()):
+        sfile = fit_dir / "posterior" / "summary.json"
+        if not sfile.is_file():
+            continue
+        doc = json.loads(sfile.read_text())
+        row = {"run": fit_dir.name, "tau_max": doc.get("tau_max"), "long_enough": doc.get("long_enough"),
+               "quantities": {}}
+        for name, q in doc["quantities"].items():
+            if "truth" not in q:
+                continue
+            for tag in ("mcmc", "laplace"):
+                st = q[tag]
+                # Gaussian level of the truth under each summary (mean, sd): z-score.
+                per.setdefault(tag, {}).setdefault(name, []).append((q["truth"] - st["mean"]) / max(st["sd"], 1e-12))
+            row["quantities"][name] = {"truth": q["truth"], "mcmc": q["mcmc"], "laplace": q["laplace"]}
+        runs.append(row)
+    from scipy.stats import norm
+
+    coverage: dict[str, Any] = {}
+    for tag, qs in per.items():
+        allz = np.concatenate([np.asarray(v) for v in qs.values()]) if qs else np.zeros(0)
+        curve = [float(np.mean(np.abs(allz) <= norm.ppf(0.5 + lv / 2))) for lv in levels] if len(allz) else []
+        coverage[tag] = {
+            "n": int(len(allz)),
+            "in50": float(np.mean(np.abs(allz) <= norm.ppf(0.75))) if len(allz) else None,
+            "in90": float(np.mean(np.abs(allz) <= norm.ppf(0.95))) if len(allz) else None,
+            "curve": {"levels": levels.tolist(), "coverage": curve},
+            "per_quantity_in90": {k: float(np.mean(np.abs(np.asarray(v)) <= norm.ppf(0.95))) for k, v in qs.items()},
+            "median_abs_z": float(np.median(np.abs(allz))) if len(allz) else None,
+            # How much wider (sd factor) the posterior would have to be for 90 % coverage;
+            # a tempered likelihood with T = 1 / factor^2 would give about that.
+            "sd_factor_for_90": float(np.quantile(np.abs(allz), 0.9) / norm.ppf(0.95)) if len(allz) else None,
+            "mean_z": float(np.mean(allz)) if len(allz) else None,
+        }
+    # Interval coverage as the samplers reported it (empirical quantiles, not Gaussian).
+    emp = {}
+    for tag in ("mcmc", "laplace"):
+        flags50 = [r["quantities"][k][tag]["in50"] for r in runs for k in r["quantities"]]
+        flags90 = [r["quantities"][k][tag]["in90"] for r in runs for k in r["quantities"]]
+        emp[tag] = {"in50": float(np.mean(flags50)) if flags50 else None,
+                    "in90": float(np.mean(flags90)) if flags90 else None}
+    fig = calibration_figure(coverage, root / "calibration.png")
+    summary = {"experiment": cfg.name, "version": __version__, "subjects": len(runs),
+               "coverage_gaussian": coverage, "coverage_quantile": emp, "runs": runs, "figure": fig.name}
+    write_json(root / "summary.json", summary)
+    return summary
+
+
+KIND_TASKS = {"convergence": (convergence_tasks, summarise_convergence),
+              "calibration": (calibration_tasks, summarise_calibration)}
 
 
 def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = (), force: bool = False,

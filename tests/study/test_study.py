@@ -86,3 +86,24 @@ def test_runner_reuses_finished_tasks_and_honours_dependencies(tmp_path):
     with ThreadPoolExecutor(2) as ex:
         run_tasks(make(), ex, force=True)
     assert calls == ["A", "B", "B", "A", "B"]
+
+
+def test_calibration_study_smoke_runs_end_to_end(tmp_path):
+    """The shipped uncertainty study at its smoke size: simulate, fit both ways, sample,
+    and a summary with coverage numbers and the calibration figure."""
+    from ahs.study.runner import run_experiment
+
+    cfg = REPO / "experiments" / "uncertainty_study.toml"
+    summary = run_experiment(cfg, smoke=True, outputs=tmp_path)
+    root = tmp_path / "uncertainty_study_smoke"
+    assert summary["subjects"] == 1 and (root / "calibration.png").is_file()
+    cov = summary["coverage_gaussian"]
+    assert set(cov) == {"mcmc", "laplace"}
+    for tag in ("mcmc", "laplace"):
+        assert cov[tag]["n"] == 6 and 0.0 <= cov[tag]["in90"] <= 1.0
+        assert len(cov[tag]["curve"]["coverage"]) == 9 and cov[tag]["sd_factor_for_90"] > 0
+    post = root / "fits" / "s101_left" / "posterior" / "summary.json"
+    assert post.is_file()
+    # A second run reuses every finished task.
+    again = run_experiment(cfg, smoke=True, outputs=tmp_path)
+    assert again["coverage_gaussian"] == summary["coverage_gaussian"]
