@@ -79,7 +79,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     sm = sub.add_parser("sample", help="sample the shape posterior of a fit (writes FIT/posterior/)")
     sm.add_argument("fit", type=Path, help="a fit folder written by 'ahs fit'")
-    sm.add_argument("--steps", type=int, default=None, help="ensemble steps (default 3000)")
+    sm.add_argument("--steps", type=int, default=None, help="ensemble steps (default 4000: about 60 tau of the default posterior)")
     sm.add_argument("--walkers", type=int, default=None, help="walkers (default 32)")
     sm.add_argument("--seed", type=int, default=None, help="seed of the sampler (default 0)")
     sm.add_argument("--likelihood", default=None, choices=("points", "render"),

@@ -49,7 +49,7 @@ class PosteriorConfig:
         surface_samples: posterior draws used for the surface standard deviation.
     """
 
-    sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(walkers=32, steps=3000))
+    sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(walkers=32, steps=4000))
     likelihood: LikelihoodConfig = field(default_factory=LikelihoodConfig)
     surface_samples: int = 200
 
@@ -230,8 +230,8 @@ def _corner(q: np.ndarray, ql: np.ndarray, truth: np.ndarray | None, path: Path)
                 ax.set_ylabel(QUANTITY_NAMES[i].replace("_mm", " (mm)"), fontsize=7)
             ax.tick_params(labelsize=6)
     axes[0, 0].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.05, 1.0))
-    fig.suptitle("Shape posterior: digit lengths and mean metacarpal length (mm); "
-                 "blue MCMC, red Laplace, black truth", fontsize=9)
+    fig.suptitle("Shape posterior: digit lengths and mean metacarpal length (mm); blue MCMC, red Laplace"
+                 + (", black the truth" if truth is not None else ""), fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
