@@ -136,8 +136,10 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
 
 
 def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any]:
-    """Mean cost per frame evaluation of a short render-and-compare fit (one frame,
-    start: the truth with every joint off by ~2 degrees and 3 mm of translation)."""
+    """Mean cost per frame-iteration of a short render-and-compare fit (one frame; start:
+    the truth with every joint off by ~2 degrees and 3 mm of translation).  Below the
+    coarse stride the fitter works coarse to fine: the timed stage is the fine one,
+    started where the coarse stage converged (as :meth:`RenderFitter.fit` does)."""
     from ahs.fit.render import RenderConfig, RenderFitter
     from ahs.fit.render_energy import RenderEnergyConfig
     from ahs.fit.types import FitParams
@@ -147,6 +149,11 @@ def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any
     th[:, 3:6] += rng.normal(0, 0.003, th[:, 3:6].shape)
     start = FitParams(truth.core, truth.kappa, th, truth.instance)
     cfg = RenderConfig(iterations=10, jacobian=jacobian, energy=RenderEnergyConfig(stride=stride, level=level))
+    if 0 < cfg.coarse_stride and stride < cfg.coarse_stride:
+        import dataclasses
+
+        coarse = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, stride=cfg.coarse_stride))
+        start = RenderFitter(coarse).fit(model, data, start).params
     fitter = RenderFitter(cfg)
     prob = fitter.problem(model, data, start)
     out = fitter.fit_problem(prob, start)

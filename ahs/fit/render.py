@@ -63,6 +63,8 @@ class RenderConfig:
         unknowns: which blocks move: any of "core", "kappa", "theta".
         mu0: initial LM damping (relative to diag(J^T J)).
         ftol: stop when an accepted step lowers the energy by less than ftol * E.
+        coarse_stride: when the energy's stride is finer than this, converge at this
+            stride first (coarse to fine); 0 disables.
         max_rejections: stop after this many consecutive rejected steps (visibility
             makes the energy piecewise smooth: near the optimum, steps keep failing at
             ever larger damping).
@@ -78,6 +80,7 @@ class RenderConfig:
     mu0: float = 1e-3
     ftol: float = 1e-5
     max_rejections: int = 4
+    coarse_stride: int = 4
     energy: RenderEnergyConfig = field(default_factory=RenderEnergyConfig)
 
     def __post_init__(self) -> None:
@@ -88,6 +91,8 @@ class RenderConfig:
         bad = set(self.unknowns) - {"core", "kappa", "theta"}
         if bad or not self.unknowns:
             raise ValueError(f"unknowns must be a non-empty subset of core, kappa, theta; got {list(self.unknowns)}")
+        if self.coarse_stride < 0:
+            raise ValueError(f"coarse_stride must be >= 0, got {self.coarse_stride}")
         if not self.time_budget_s >= 0 or not self.mu0 > 0 or not self.ftol >= 0:
             raise ValueError("time_budget_s and ftol must be >= 0, mu0 > 0")
 
@@ -113,10 +118,30 @@ class RenderFitter:
                              frame_gaps=keyframe_gaps(data.stems))
 
     def fit(self, model: Any, data: FitData, init: FitParams) -> FitOutcome:
-        """Refine ``init`` against the depth maps of ``data``."""
+        """Refine ``init`` against the depth maps of ``data``.
+
+        Below ``coarse_stride`` (e.g. at full resolution) the fit is coarse to fine: it
+        first converges at ``coarse_stride``, then refines at the requested stride from
+        there, where steps are small and most BVHs are kept.
+        """
+        import dataclasses
+
         t0 = time.perf_counter()
+        cfg = self.config
+        coarse = None
+        if 0 < cfg.coarse_stride and cfg.energy.stride < cfg.coarse_stride:
+            ccfg = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, stride=cfg.coarse_stride),
+                                       coarse_stride=0)
+            coarse = RenderFitter(ccfg, self.callback).fit(model, data, init)
+            init = coarse.params
         prob = self.problem(model, data, init)
-        return self.fit_problem(prob, init, t0)
+        out = self.fit_problem(prob, init, t0)
+        if coarse is not None:
+            out = dataclasses.replace(
+                out, history=coarse.history + out.history,
+                extra={**out.extra, "render_coarse": coarse.extra["render"]},
+                timings={**out.timings, "render_coarse_s": coarse.timings["render_lm_s"]})
+        return out
 
     def fit_problem(self, prob: RenderProblem, init: FitParams, t0: float | None = None) -> FitOutcome:
         """:meth:`fit` on a prepared :meth:`problem` (its counters then tell the cost)."""

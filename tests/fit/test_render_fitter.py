@@ -141,3 +141,13 @@ def test_fit_cli_methods_write_the_contract_outputs(sim, tmp_path, method):
         assert set(st) == {"correspondence", "render"}
         assert st["render"]["metrics"]["E_d2m_mm"] == doc["metrics"]["E_d2m_mm"]
         assert {h.get("stage") for h in doc["history"]} >= {"render"}
+
+
+def test_fine_strides_run_coarse_to_fine(sim):
+    _, model, data, truth = sim
+    start = _perturbed(truth, seed=5)
+    cfg = RenderConfig(iterations=3, unknowns=("theta",), energy=RenderEnergyConfig(stride=2))
+    out = RenderFitter(cfg).fit(model, data, start)
+    assert "render_coarse" in out.extra and out.extra["render"]["resolution"] == [240, 320]
+    assert out.extra["render_coarse"]["resolution"] == [120, 160]
+    assert len(out.history) == out.extra["render_coarse"]["iterations"] + out.extra["render"]["iterations"]
