@@ -110,12 +110,14 @@ class RenderEnergyConfig:
             rays for a 640x480 sensor.
         level: limit-surface samples per patch edge of the rendered tessellation
             (3: 13,896 triangles, the level the fit's surfaces are written at).
-        sigma_depth: robust kernel width of the depth and points terms, cm.  0.15 cm is
-            about the axial noise of the simulated SR300 at arm's length; the
-            supplement's sigma_x = 0.3 cm is the width of correspondence residuals,
-            which also carry correspondence and model error.  Measured on a simulated
-            subject (correspondence fit refined): 0.3 cm left the fitted-to-true
-            surface error at 1.03 mm and raised E_d2m, 0.15 cm gave 0.80 mm and lowered it.
+        sigma_depth: robust kernel width of the depth and points terms, cm.  0.1 cm is
+            twice the simulated SR300's axial noise at 0.5 m (0.5 mm, :mod:`ahs.sensor.noise`);
+            the supplement's sigma_x = 0.3 cm is the width of correspondence residuals,
+            which also carry correspondence and model error.  Measured on simulated
+            subjects 5 and 8 (correspondence fit refined): 0.3 cm left the
+            fitted-to-true surface error at 1.03 mm (subject 5) and raised E_d2m;
+            0.15 cm gave 0.80 / 0.92 mm but raised subject 8's E_d2m by 0.006 mm;
+            0.1 cm gave 0.78 / 0.97 mm and lowered E_d2m on both.
         kernel: "cauchy", "geman_mcclure" or "l2".
         truncation: depth residuals beyond this (cm) cost a constant, pull nothing.
         sigma_px: width of the silhouette term, pixels (full resolution).
@@ -137,7 +139,7 @@ class RenderEnergyConfig:
 
     stride: int = 4
     level: int = 3
-    sigma_depth: float = 0.15
+    sigma_depth: float = 0.1
     kernel: str = "cauchy"
     truncation: float = 2.0
     sigma_px: float = 2.0
