@@ -156,6 +156,11 @@ def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any
         start = RenderFitter(coarse).fit(model, data, start).params
     fitter = RenderFitter(cfg)
     prob = fitter.problem(model, data, start)
+    # The start's render and BVH build are set-up, not iterations: render it once, then
+    # count only what the LM iterations add (the start's Jacobian is recounted).
+    prob.evaluate(prob.initial_state(start), False)
+    for k in prob.counters:
+        prob.counters[k] = 0 * prob.counters[k]
     out = fitter.fit_problem(prob, start)
     c = prob.counters
     its = max(int(out.extra["render"]["iterations"]), 1)
