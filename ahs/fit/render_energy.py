@@ -98,7 +98,7 @@ __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem"
 RENDER_TERMS = ("depth", "points", "silhouette")
 _PRIOR_TERMS = ("core", "skeleton", "l2", "prior", "motion", "scale")
 #: Rows of a frame used for its preconditioner block (rescaled to all rows).
-GRAM_ROWS = 150
+GRAM_ROWS = 100
 
 
 @dataclass(frozen=True)
@@ -494,6 +494,7 @@ class RenderProblem:
         self.B = self.weights.shape[1]
         self._cache: dict[int, tuple[bytes, Any]] = {}
         self._rows_cache: dict[int, tuple[bytes, Any]] = {}
+        self._obs_index: dict[int, np.ndarray] = {}
         self._skin_cache: dict[int, tuple[Any, Any]] = {}
         self._rest_cache: tuple[bytes, Any] | None = None
 
@@ -671,8 +672,9 @@ class RenderProblem:
         rendered[vj.ray] = True
         both = hand[vj.ray]
         d_sel = np.flatnonzero(both)
-        # Points the rendering misses.
-        miss = np.flatnonzero(hand & ~rendered)
+        # Points the rendering misses (work on the observed pixels only, not the image).
+        obs = self._observed_index(f)
+        miss = obs[~rendered[obs]]
         pts = tg.points.reshape(-1, 3)[miss]
         _, I, bary = closest_points(pts, q, self.tess.triangles, self.vert_tris)
         # Model over observed background (or over something far behind it).
@@ -697,6 +699,14 @@ class RenderProblem:
             "s_tri": vj.triangle[s_sel], "s_bary": vj.bary[s_sel], "s_target": target,
             "n_rendered": int(len(vj.ray)), "n_observed": int(hand.sum()),
         }
+
+    def _observed_index(self, f: int) -> np.ndarray:
+        """Flat indices of frame f's observed hand pixels (cached)."""
+        hit = self._obs_index.get(f)
+        if hit is None:
+            hit = np.flatnonzero(self.targets[f].hand.ravel())
+            self._obs_index[f] = hit
+        return hit
 
     def _depth_fixed(self, q: np.ndarray, a: dict):
         """Depth and d depth / d q of the assignment's pixels on their fixed triangles (numpy)."""
