@@ -129,6 +129,10 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     from ahs.model.hand import load_hand
 
     t0 = time.perf_counter()
+    try:
+        cfg.sampler.validate_for(len(NAMES))
+    except ValueError as exc:
+        raise InputError(f"--walkers: {exc}") from None
     fit = read_fit(fit_dir)
     seq = Path(seq_path) if seq_path is not None else Path(str(fit.raw.get("sequence", "")))
     if not seq.is_dir():

@@ -136,6 +136,14 @@ def test_ahs_sample_rejects_a_folder_that_is_not_a_fit(tmp_path, capsys):
     assert rc == 2 and err.startswith("ahs: error:") and len(err.strip().splitlines()) == 1
 
 
+def test_too_few_walkers_is_a_one_line_error(case, capsys):
+    from ahs.cli import main
+
+    rc = main(["sample", str(case[1]), "--walkers", "8"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "at least 2 * ndim = 14 walkers" in err and len(err.strip().splitlines()) == 1
+
+
 def test_posterior_config_validates():
     with pytest.raises(ValueError, match="kind"):
         LikelihoodConfig(kind="pixels")
