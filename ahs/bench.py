@@ -13,7 +13,6 @@ frame-iteration of a short fit, which mixes the two as the fitter does.
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
@@ -159,8 +158,7 @@ def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any
     # The start's render and BVH build are set-up, not iterations: render it once, then
     # count only what the LM iterations add (the start's Jacobian is recounted).
     prob.evaluate(prob.initial_state(start), False)
-    for k in prob.counters:
-        prob.counters[k] = 0 * prob.counters[k]
+    prob.counters.update({k: type(v)(0) for k, v in prob.counters.items()})
     out = fitter.fit_problem(prob, start)
     c = prob.counters
     its = max(int(out.extra["render"]["iterations"]), 1)

@@ -30,8 +30,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import numpy as np
-
 from ahs.fit.data import keyframe_gaps
 from ahs.fit.lm import LMConfig, levenberg_marquardt
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
@@ -148,7 +146,6 @@ class RenderFitter:
         from ahs.config import to_dict
         from threadpoolctl import threadpool_limits
 
-        cfg = self.config
         t0 = time.perf_counter() if t0 is None else t0
         # One BLAS thread: OpenBLAS threads spin after each call and take the cores
         # from Embree's BVH build (measured: a build 15 -> 30 ms on 2 cores).

@@ -74,7 +74,6 @@ one small GEMM per frame instead of the (T, 3, n_pose) tessellation Jacobian.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from dataclasses import dataclass, field
@@ -459,14 +458,11 @@ class RenderProblem:
         cfg: the energy.
         active: unknown blocks, a subset of ("core", "kappa", "theta").
         frame_gaps: video frames between consecutive keyframes (motion term).
-        renderer: unused (kept for callers of an earlier signature); each frame has its
-            own :class:`ahs.sensor.render.DepthRenderer`, so that a frame whose mesh
-            barely moved keeps its BVH (see :meth:`render_frame`).
     """
 
     def __init__(self, model: Any, data: FitData, init: FitParams, cfg: RenderEnergyConfig,
                  active: tuple[str, ...] = ("core", "kappa", "theta"),
-                 frame_gaps: np.ndarray | None = None, renderer: Any = None):
+                 frame_gaps: np.ndarray | None = None):
         from ahs.fit.correspondence import state_from_params
 
         bad = set(active) - {"core", "kappa", "theta"}
@@ -487,6 +483,8 @@ class RenderProblem:
         st = state_from_params(init, np.zeros(0, np.int64), np.zeros((0, 2)), True, model)
         self.rest_delta = st.inst - st.core[None]  # (F, M, 3), held fixed
         self.targets = frame_targets(data, cfg)
+        # One renderer (scene, BVH) per frame, so that a frame whose mesh barely moved
+        # keeps its BVH (see render_frame).
         self._renderers: list[Any] = [None] * self.F
         self._rebuilt_uv: list[np.ndarray | None] = [None] * self.F
         self.counters = {"renders": 0, "rebuilds": 0, "frame_evaluations": 0, "frame_s": 0.0}
@@ -536,11 +534,16 @@ class RenderProblem:
         self._skin_cache[f] = (key, out)
         return out
 
+    def _blend(self, M: np.ndarray) -> np.ndarray:
+        """(M, 3, 4) per-vertex LBS transforms ``sum_b w_jb M_b`` from (B, 3, 4) bone ones;
+        the linear part ``[:, :, :3]`` is each vertex's d X_j / d v_j."""
+        return (self.weights @ M.reshape(self.B, 12)).reshape(-1, 3, 4)
+
     def frame_mesh(self, state: en.State, f: int) -> tuple[np.ndarray, np.ndarray]:
         """Posed tessellation vertices q_f (T, 3) and the rest mesh V_f (M, 3) of frame f."""
         Vf = state.core + self.rest_delta[f]
         M = self.skinning(state, f)[0]
-        A = (self.weights @ M.reshape(self.B, 12)).reshape(-1, 3, 4)  # LBS, per vertex
+        A = self._blend(M)
         X = np.einsum("mij,mj->mi", A[:, :, :3], Vf) + A[:, :, 3]
         return np.asarray(self.W @ X), Vf
 
@@ -813,7 +816,7 @@ class RenderProblem:
             dms.append(dMk)
             cols_pk.append(lay.offsets["kappa"] + np.arange(dMk.shape[1]))
         dM = np.concatenate(dms, axis=1).reshape(self.B, -1, 12) if dms else None
-        R = np.einsum("mb,bij->mij", self.weights, M[:, :, :3]) if "core" in lay.offsets else None
+        R = self._blend(M)[:, :, :3] if "core" in lay.offsets else None
         pk = np.concatenate(cols_pk) if cols_pk else np.zeros(0, np.int64)
         # Preconditioner pieces from explicit rows of a subsample.
         gram, diag = None, np.zeros(lay.n)
@@ -866,7 +869,7 @@ class RenderProblem:
                 cols.append(np.broadcast_to(start + np.arange(P), (nr, P)))
                 vals.append(J)
         if "core" in lay.offsets:
-            R = (self.weights @ M[:, :, :3].reshape(self.B, 9)).reshape(-1, 3, 3)  # (M, 3, 3)
+            R = self._blend(M)[:, :, :3]  # (M, 3, 3)
             G = R.reshape(-1, 9)[cols_]  # (n, K, 9)
             cR = (c[:, None, 0:1] * G[..., 0:3] + c[:, None, 1:2] * G[..., 3:6]
                   + c[:, None, 2:3] * G[..., 6:9])  # (n, K, 3): c^T R_s

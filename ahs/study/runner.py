@@ -101,6 +101,15 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
             ex.shutdown()
 
 
+def _simulate_task(s: Any, seed: int, hand: str, seq: Path) -> Task:
+    """The task that writes the simulated sequence ``seq`` of one subject and hand."""
+    return Task(f"simulate s{seed}_{hand}", task_simulate, {
+        "out": str(seq),
+        "spec": {"subject_seed": seed, "motion_seed": s.motion_seed, "frames": s.frames,
+                 "sensor": s.sensor, "hand": hand, "noise": s.noise, "background": s.background},
+    }, seq)
+
+
 def convergence_tasks(cfg: ExperimentConfig, root: Path) -> list[Task]:
     """Simulate each sequence once; fit it with every method (same initialisation)."""
     tasks = []
@@ -109,11 +118,7 @@ def convergence_tasks(cfg: ExperimentConfig, root: Path) -> list[Task]:
         for hand in s.hands:
             sid = f"s{seed}_{hand}"
             seq = root / "sequences" / sid
-            tasks.append(Task(f"simulate {sid}", task_simulate, {
-                "out": str(seq),
-                "spec": {"subject_seed": seed, "motion_seed": s.motion_seed, "frames": s.frames,
-                         "sensor": s.sensor, "hand": hand, "noise": s.noise, "background": s.background},
-            }, seq))
+            tasks.append(_simulate_task(s, seed, hand, seq))
             for m in cfg.methods:
                 out = root / "fits" / f"{sid}_{m}"
                 overrides = [f'correspondence.method="{m}"']
@@ -157,11 +162,7 @@ def calibration_tasks(cfg: ExperimentConfig, root: Path) -> list[Task]:
             sid = f"s{seed}_{hand}"
             seq = root / "sequences" / sid
             fit = root / "fits" / sid
-            tasks.append(Task(f"simulate {sid}", task_simulate, {
-                "out": str(seq),
-                "spec": {"subject_seed": seed, "motion_seed": s.motion_seed, "frames": s.frames,
-                         "sensor": s.sensor, "hand": hand, "noise": s.noise, "background": s.background},
-            }, seq))
+            tasks.append(_simulate_task(s, seed, hand, seq))
             tasks.append(Task(f"fit {sid}", task_fit, {"seq": str(seq), "out": str(fit), "fit": cfg.fit,
                                                       "overrides": [], "method": method},
                               fit, after=(f"simulate {sid}",)))

@@ -187,6 +187,4 @@ def test_matrix_free_operator_equals_the_explicit_jacobian(problem, monkeypatch)
         assert np.allclose(Op.rmatvec(y), J.T @ y, rtol=1e-10, atol=1e-10 * np.abs(J.T @ y).max())
     exact = np.asarray(J.multiply(J).sum(axis=0)).ravel()
     est = op["jtj_diag"]
-    big = exact > 1e-6 * exact.max()
-    ratio = est[big] / exact[big]
     assert np.allclose(est, exact, rtol=1e-9, atol=1e-12 * exact.max())  # small frames: exact

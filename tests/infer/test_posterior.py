@@ -10,7 +10,7 @@ import pytest
 from ahs.fit.data import prepare_data
 from ahs.fit.types import FitOutcome, FitParams
 from ahs.infer.likelihood import LikelihoodConfig, PointLikelihood
-from ahs.infer.posterior import PosteriorConfig, laplace, run_posterior
+from ahs.infer.posterior import PosteriorConfig, laplace
 from ahs.infer.sampler import SamplerConfig
 from ahs.infer.shape_space import NAMES, ShapeSpace, group_matrix, quantities_from_lengths
 from ahs.model import kinematics as kin
