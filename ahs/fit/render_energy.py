@@ -477,7 +477,8 @@ class RenderProblem:
         self.layout = self.prior.layout
         self.tess = model.tessellation(cfg.level)
         self.W = sp.csr_matrix(self.tess.W)
-        self.sup_cols, self.sup_w = _supports(model.handedness, cfg.level, self.W, self.tess.triangles)
+        self.sup_cols, self.sup_w = _supports(model.handedness, cfg.level, self.W, self.tess.triangles,
+                                              getattr(model, "surface_kind", "loop"))
         self.Wb = np.asarray(self.W @ np.asarray(model.template.weights, dtype=np.float64))  # (T, B)
         self.vert_tris = _vertex_triangles(self.tess.triangles, self.W.shape[0])
         st = state_from_params(init, np.zeros(0, np.int64), np.zeros((0, 2)), True, model)
@@ -910,19 +911,19 @@ def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _supports_cached(hand: str, level: int) -> tuple[np.ndarray, np.ndarray]:
+def _supports_cached(hand: str, level: int, surface: str = "loop") -> tuple[np.ndarray, np.ndarray]:
     from ahs.model.hand import load_hand
 
-    tess = load_hand(hand).tessellation(level)
+    tess = load_hand(hand, surface).tessellation(level)
     cols, w = triangle_supports(tess.W, tess.triangles)
     cols.setflags(write=False)
     w.setflags(write=False)
     return cols, w
 
 
-def _supports(hand: str, level: int, W: sp.spmatrix, triangles: np.ndarray):
+def _supports(hand: str, level: int, W: sp.spmatrix, triangles: np.ndarray, surface: str = "loop"):
     try:
-        return _supports_cached(hand, level)
+        return _supports_cached(hand, level, surface)
     except Exception:  # noqa: BLE001 - a model not from load_hand: compute directly
         return triangle_supports(W, triangles)
 

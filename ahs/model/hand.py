@@ -7,6 +7,7 @@ structure, tessellation matrices) is computed once per handedness and cached.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -27,12 +28,16 @@ class HandModel:
         skeleton: the rest skeleton derived from the template.
         patches: Loop patch structure of the control mesh.
         limits: joint limits and pose prior.
+        surface_kind: "loop" (the Loop limit surface, the model of the paper) or "linear"
+            (the control mesh's own flat triangles, :func:`ahs.model.loop.linear_patches`;
+            the ablation of Taylor et al. 2014, Sec. 5).
     """
 
     template: Template
     skeleton: kin.Skeleton
     patches: loop.Patches
     limits: PoseLimits
+    surface_kind: str = "loop"
 
     @property
     def handedness(self) -> str:
@@ -73,7 +78,7 @@ class HandModel:
 
     def tessellation(self, level: int) -> loop.Tessellation:
         """The limit-surface tessellation at ``level`` samples per patch edge (cached)."""
-        return _tessellation(self.handedness, level)
+        return _tessellation(self.handedness, level, self.surface_kind)
 
     def surface(self, control_vertices: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
         """Points (P, 3) and triangles (T, 3) of the limit surface of a control mesh."""
@@ -81,9 +86,19 @@ class HandModel:
         return tess.W @ np.asarray(control_vertices), tess.triangles
 
 
-@functools.lru_cache(maxsize=4)
-def load_hand(hand: str = "left") -> HandModel:
-    """The shipped hand model for ``hand`` ("left" or "right"), cached."""
+#: The surfaces a :class:`HandModel` can have.
+SURFACES = ("loop", "linear")
+
+
+@functools.lru_cache(maxsize=8)
+def load_hand(hand: str = "left", surface: str = "loop") -> HandModel:
+    """The shipped hand model for ``hand`` ("left" or "right") with the given
+    ``surface`` (one of :data:`SURFACES`), cached."""
+    if surface not in SURFACES:
+        raise ValueError(f"surface must be one of {', '.join(SURFACES)}, got {surface!r}")
+    if surface == "linear":
+        return dataclasses.replace(load_hand(hand), patches=loop.linear_patches(load_hand(hand).patches),
+                                   surface_kind="linear")
     t = load_template(hand)
     return HandModel(
         template=t,
@@ -94,5 +109,5 @@ def load_hand(hand: str = "left") -> HandModel:
 
 
 @functools.lru_cache(maxsize=16)
-def _tessellation(hand: str, level: int) -> loop.Tessellation:
-    return loop.tessellate(load_hand(hand).patches, level)
+def _tessellation(hand: str, level: int, surface: str = "loop") -> loop.Tessellation:
+    return loop.tessellate(load_hand(hand, surface).patches, level)

@@ -31,6 +31,7 @@ Subdivision rules are those of ``igl.loop`` (Warren's beta, see
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -337,6 +338,29 @@ def build_patches(faces: NDArray, n_vertices: int, fit_level: int = DEFAULT_FIT_
 # --------------------------------------------------------------------------- #
 # Evaluation
 # --------------------------------------------------------------------------- #
+
+
+def linear_patches(patches: Patches) -> Patches:
+    """The piecewise-linear surface of the same control mesh, in the same parameters.
+
+    Face ``f`` becomes the flat triangle ``S(u, v) = (1-u-v) V_a + u V_b + v V_c`` of
+    its corners: monomial coefficients ``1 -> V_a``, ``u -> V_b - V_a``,
+    ``v -> V_c - V_a``, all higher ones zero.  Everything that works on
+    :class:`Patches` (evaluation, basis matrices, the walker, tessellation) then works
+    on the control mesh itself.  This is the ablation of Taylor et al. 2014, Sec. 5
+    ("subdivision surface against polygon mesh"): the same energy, with normals that
+    jump across edges and a surface that is no longer smooth.
+    """
+    f = patches.faces
+    n_f = f.shape[0]
+    i1 = _tab.MONOMIAL_EXPONENTS.index((1, 0))
+    i2 = _tab.MONOMIAL_EXPONENTS.index((0, 1))
+    rows = np.concatenate([15 * np.arange(n_f)] * 1 + [15 * np.arange(n_f) + i1] * 2
+                          + [15 * np.arange(n_f) + i2] * 2)
+    cols = np.concatenate([f[:, 0], f[:, 1], f[:, 0], f[:, 2], f[:, 0]])
+    vals = np.concatenate([np.ones(n_f), np.ones(n_f), -np.ones(n_f), np.ones(n_f), -np.ones(n_f)])
+    mono = sp.csr_matrix((vals, (rows, cols)), shape=(15 * n_f, patches.n_vertices))
+    return dataclasses.replace(patches, monomial_matrix=mono)
 
 
 def _check_points(patches: Patches, face_idx: NDArray, uv: NDArray) -> tuple[IntArray, FloatArray]:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ahs.model import kinematics as kin
+from ahs.model import loop
 from ahs.model.hand import load_hand
 from ahs.model.pose_prior import sample_pose
 from ahs.model.shape import ShapeParams, apply_shape
@@ -138,3 +139,37 @@ def test_limit_surface_lies_on_independent_subdivision():
     # Regular points: exact up to the level-5 interpolation error; Bezier patches: < 0.5 % of an edge.
     assert res.max < 0.005 * edge, res.line()
     assert res.p95 < 5e-6, res.line()
+
+
+def test_linear_surface_is_the_control_mesh(rng):
+    """The ablation's piecewise-linear surface: points are barycentric combinations of
+    the face corners, tangents are the edge vectors, and its tessellation lies on the
+    control triangles (so the walker and every basis matrix see the control mesh)."""
+    lin = load_hand("left", "linear")
+    assert lin.surface_kind == "linear" and load_hand("left").surface_kind == "loop"
+    V = lin.template.vertices + 1e-3 * rng.standard_normal(lin.template.vertices.shape)
+    F = lin.patches.faces
+    n = 200
+    fi = rng.integers(0, len(F), n)
+    uv = rng.dirichlet([1, 1, 1], n)[:, 1:]
+    S = loop.evaluate(lin.patches, fi, uv, V)
+    a, b, c = V[F[fi, 0]], V[F[fi, 1]], V[F[fi, 2]]
+    w = 1 - uv.sum(1, keepdims=True)
+    np.testing.assert_allclose(S.positions, w * a + uv[:, :1] * b + uv[:, 1:] * c, atol=1e-12)
+    np.testing.assert_allclose(S.du, b - a, atol=1e-12)
+    np.testing.assert_allclose(S.dv, c - a, atol=1e-12)
+    # The Loop surface differs from the control mesh (it shrinks towards the inside).
+    S_loop = loop.evaluate(load_hand("left").patches, fi, uv, V)
+    assert np.median(np.linalg.norm(S_loop.positions - S.positions, axis=1)) > 1e-4
+    # Walking across an edge keeps the point on the flat surface (same parameters).
+    fi2, uv2 = loop.walk(lin.patches, fi, uv, 0.7 * rng.standard_normal((n, 2)))
+    P2 = loop.evaluate(lin.patches, fi2, uv2, V).positions
+    tri = V[F[fi2]]
+    bary = np.stack([1 - uv2.sum(1), uv2[:, 0], uv2[:, 1]], 1)
+    np.testing.assert_allclose(P2, np.einsum("nk,nkd->nd", bary, tri), atol=1e-12)
+    # Its tessellation: every point on a control triangle.
+    pts, _ = lin.surface(V, 2)
+    tess = lin.tessellation(2)
+    tri = V[F[tess.face_idx]]
+    bary = np.stack([1 - tess.uv.sum(1), tess.uv[:, 0], tess.uv[:, 1]], 1)
+    np.testing.assert_allclose(pts, np.einsum("nk,nkd->nd", bary, tri), atol=1e-12)
