@@ -134,9 +134,15 @@ def test_no_hand_names_the_file(tmp_path):
     r.add_mesh("wall", *wall_mesh(0.9))
     depth = np.stack([r.render().depth] * 2)
     seq_path = write_sequence(tmp_path / "walls", INTR, ["1", "2"], depth)
+    with pytest.raises(InputError, match="no hand found in any frame") as exc:
+        segment_sequence(read_sequence(seq_path))
+    assert exc.value.path == seq_path and "1.png: " in str(exc.value)
+    # Only one frame without a hand: that frame is named.
+    out = render_scene(0.0)
+    seq_path = write_sequence(tmp_path / "one", INTR, ["1", "2"], np.stack([out.depth, depth[1]]))
     with pytest.raises(InputError, match="no hand found") as exc:
         segment_sequence(read_sequence(seq_path))
-    assert str(seq_path / "1.png") in str(exc.value)
+    assert exc.value.path == seq_path / "2.png"
 
 
 def test_sidecar_overrides_and_saved_masks(tmp_path):

@@ -2,7 +2,7 @@
 
 Per frame:
 
-1. **Segment** the hand (:func:`ahs.segment.segment_sequence`, or masks given by the
+1. **Segment** the hand (:func:`ahs.segment.segment_frames`, or masks given by the
    caller).  A frame in which the segmenter finds no hand is skipped, not fatal.
 2. **Back-project** every hand pixel with a measurement (camera frame, metres): these
    are ``all_points``, the data of the E_d2m metric.
@@ -18,7 +18,10 @@ Per frame:
    fewer (small or thin clouds), the remaining places are filled by a seeded draw
    from the unused points.
 5. **Degenerate frames** (fewer than ``min_points`` hand points with normals) are
-   skipped with a warning and listed in ``FitData.skipped``.
+   skipped with a warning and listed in ``FitData.skipped``, as are frames without a
+   hand and those the reader left out (no usable depth, :func:`~ahs.io.sequence.read_sequence`).
+   No frame is dropped silently.  When no frame is usable, the sequence is one
+   ``InputError`` naming its folder (and no per-frame warnings come before it).
 
 Handedness comes from ``intrinsics.json``; if it has none, "left" is assumed with a
 warning (``FitData.intrinsics.handedness`` stays ``None``, so writers can say that it
@@ -36,7 +39,7 @@ import numpy.typing as npt
 
 from ahs.errors import InputError
 from ahs.fit.types import FitData, FrameData
-from ahs.io.sequence import Sequence, read_sequence
+from ahs.io.sequence import Sequence, natural_sorted, read_sequence
 from ahs.sensor.camera import normals_from_depth, points_from_depth
 
 __all__ = ["prepare_data", "voxel_subsample", "data_subset", "keyframe_gaps", "flying_pixels", "DEFAULT_HANDEDNESS", "MIN_POINTS"]
@@ -130,28 +133,11 @@ def _normals_at(depth: np.ndarray, intr, ij: np.ndarray, max_angle_deg: float
 
 
 def _segment(seq: Sequence) -> tuple[np.ndarray, dict[str, str]]:
-    """Masks of every frame; frames the segmenter rejects get an empty mask + reason."""
+    """Masks of every frame; frames the segmenter finds no hand in get an empty mask
+    and are listed (stem -> why)."""
     from ahs import segment as seg
 
-    try:
-        return seg.segment_sequence(seq), {}
-    except InputError as exc:
-        if "no hand found" not in str(exc):
-            raise  # a malformed sidecar etc.: the user must fix it
-    # Some frame has no hand: segment frame by frame and skip those that fail.
-    base = seg.SegmentParams()
-    glob_o, per_frame = seg.load_overrides(seq.path)
-    sidecar = seq.path / seg.SIDECAR
-    p_all = seg.params_for(base, glob_o, sidecar)
-    masks = np.zeros((len(seq),) + seq.raw.shape[1:], dtype=bool)
-    failed: dict[str, str] = {}
-    for i, stem in enumerate(seq.stems):
-        p = seg.params_for(p_all, per_frame[stem], sidecar) if stem in per_frame else p_all
-        try:
-            masks[i], _ = seg.segment_frame(seq.depth(i), seq.intrinsics, p, seq.frame_path(i))
-        except InputError as exc:
-            failed[stem] = "segmentation: " + str(exc).split(": ", 1)[-1]
-            warnings.warn(f"{seq.frame_path(i)}: skipped, {failed[stem]}", stacklevel=3)
+    masks, _, failed = seg.segment_frames(seq)
     return masks, failed
 
 
@@ -225,17 +211,13 @@ def prepare_data(
         m_all = np.asarray(masks, dtype=bool)
         if m_all.shape != seq.raw.shape:
             raise InputError(f"masks have shape {m_all.shape}, the sequence {seq.raw.shape}", seq.path)
-    handedness = intr.handedness
-    if handedness is None:
-        warnings.warn(f"{seq.path / 'intrinsics.json'}: no handedness given; assuming "
-                      f"'{DEFAULT_HANDEDNESS}' (add \"handedness\": \"left\" | \"right\")",
-                      stacklevel=2)
-        handedness = DEFAULT_HANDEDNESS
     frames: list[FrameData] = []
-    skipped: list[tuple[str, str]] = []
+    # Why each left-out frame was left out, by stem; the reader's skipped frames
+    # (no usable depth) were warned about there, the others are below.
+    skipped: dict[str, str] = dict(seq.skipped)
     for i, stem in enumerate(seq.stems):
         if stem in failed:
-            skipped.append((stem, failed[stem]))
+            skipped[stem] = "segmentation: " + failed[stem]
             continue
         depth = seq.depth(i)
         mask = m_all[i] & (depth > 0)
@@ -244,10 +226,8 @@ def prepare_data(
         nrm_img, ok = _normals_at(depth, intr, ij, max_normal_angle_deg)
         n_ok = int(ok.sum())
         if n_ok < min_points:
-            reason = (f"degenerate: {len(all_pts)} hand points, {n_ok} with a valid normal "
-                      f"(< {min_points})")
-            skipped.append((stem, reason))
-            warnings.warn(f"{seq.frame_path(i)}: skipped, {reason}", stacklevel=2)
+            skipped[stem] = (f"degenerate: {len(all_pts)} hand points, {n_ok} with a valid "
+                             f"normal (< {min_points})")
             continue
         cand = np.flatnonzero(ok)
         sel = cand[voxel_subsample(all_pts[cand], n_points, np.random.default_rng([seed, i]))]
@@ -260,11 +240,34 @@ def prepare_data(
             mask=m_all[i].copy(),
             depth=depth,
         ))
+    order = natural_sorted(list(skipped))
     if not frames:
-        why = "; ".join(f"{s}: {r}" for s, r in skipped[:3])
-        raise InputError(f"no usable frame ({why})", seq.path)
+        # One error and no warnings before it: the whole sequence is unusable.
+        raise InputError(_no_frame_message(seq, skipped, failed, order), seq.path)
+    for stem in order:
+        if stem in seq.stems:
+            warnings.warn(f"{seq.path / (stem + '.png')}: skipped, {skipped[stem]}", stacklevel=2)
+    handedness = intr.handedness
+    if handedness is None:
+        warnings.warn(f"{seq.path / 'intrinsics.json'}: no handedness given; assuming "
+                      f"'{DEFAULT_HANDEDNESS}' (add \"handedness\": \"left\" | \"right\")",
+                      stacklevel=2)
+        handedness = DEFAULT_HANDEDNESS
     return FitData(intrinsics=intr, handedness=handedness, frames=tuple(frames),
-                   skipped=tuple(skipped), source=str(seq.path))
+                   skipped=tuple((s, skipped[s]) for s in order), source=str(seq.path))
+
+
+def _no_frame_message(seq: Sequence, skipped: dict[str, str], failed: dict[str, str],
+                      order: list[str]) -> str:
+    """Why no frame of ``seq`` is usable: "no hand found in any frame" when the
+    segmenter found none in every frame with depth, else the first reasons."""
+    if seq.stems and all(s in failed for s in seq.stems):
+        from ahs.segment import no_hand_summary
+
+        return f"no usable frame: no hand found in any frame ({no_hand_summary(seq, failed)})"
+    why = "; ".join(f"{s}: {skipped[s]}" for s in order[:2])
+    more = f"; ... ({len(order)} frames)" if len(order) > 2 else ""
+    return f"no usable frame ({why}{more})"
 
 
 def data_subset(data: FitData, stems: Seq[str]) -> FitData:

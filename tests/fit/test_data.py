@@ -183,3 +183,16 @@ def test_flying_pixels_are_flagged_and_the_surface_is_kept(rng):
     assert all(out[i, j] for i, j in fly)
     assert out.sum() == len(fly)  # the slope (1 mm per pixel) and the noise are kept
     assert not flying_pixels(z, np.zeros_like(mask)).any()
+
+
+def test_frame_without_depth_is_listed_as_skipped(seq, tmp_path):
+    # The reader leaves out a frame without measurements (with a warning); the data
+    # lists it with the others it skipped, so the fit's result.json names it.
+    s = read_sequence(seq)
+    depth = s.depth_m.astype(np.float64).copy()
+    depth[1] = 0.0
+    out = write_sequence(tmp_path / "empty1", s.intrinsics, s.stems, depth)
+    with pytest.warns(UserWarning, match=r"001\.png: skipped, no depth measurement"):
+        d = prepare_data(out, n_points=300)
+    assert d.stems == ("000", "002")
+    assert d.skipped == (("001", "no depth measurement (all pixels are 0)"),)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -169,10 +170,6 @@ def bad_cases():
         Image.fromarray(np.full((31, 40), 7, np.uint16)).save(p / "f2.png")
         return p / "f2.png"
 
-    def all_zero(p):
-        Image.fromarray(np.zeros((30, 40), np.uint16)).save(p / "f1.png")
-        return p / "f1.png"
-
     def no_frames(p):
         for f in p.glob("*.png"):
             f.unlink()
@@ -180,7 +177,7 @@ def bad_cases():
 
     return [missing_intrinsics, not_json, not_object, incomplete, fx_zero, fx_negative, fx_string,
             fy_bool, absurd_size, fractional_size, unknown_handedness, size_mismatch, eight_bit,
-            rgb, truncated, not_png, garbage, other_size, all_zero, no_frames]
+            rgb, truncated, not_png, garbage, other_size, no_frames]
 
 
 @pytest.mark.parametrize("mutate", bad_cases(), ids=lambda f: f.__name__)
@@ -192,6 +189,24 @@ def test_each_malformation_is_one_input_error_naming_the_file(tmp_path, mutate):
     msg = str(exc.value)
     assert str(culprit) in msg and "\n" not in msg, msg
     assert exc.value.path == culprit
+
+
+def test_frames_without_usable_depth_are_skipped_with_a_warning(tmp_path):
+    path = make_seq(tmp_path)
+    Image.fromarray(np.zeros((30, 40), np.uint16)).save(path / "f1.png")
+    with pytest.warns(UserWarning, match=r"f1\.png: skipped, no depth measurement"):
+        seq = read_sequence(path)
+    assert seq.stems == ("f0", "f2") and seq.raw.shape == (2, 30, 40)
+    assert [s for s, _ in seq.skipped] == ["f1"]
+    # No frame usable: one error naming the folder, and no warning before it.
+    for f in ("f0", "f2"):
+        Image.fromarray(np.full((30, 40), 65535, np.uint16)).save(path / f"{f}.png")
+    write_intr(path, depth_unit_mm=1.0)  # 65.5 m: beyond any sensor
+    with pytest.raises(InputError, match="no frame has usable depth") as exc, \
+            warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_sequence(path)
+    assert exc.value.path == path and "working range" in str(exc.value)
 
 
 def test_missing_path_and_file_path(tmp_path):
