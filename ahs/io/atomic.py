@@ -17,6 +17,22 @@ from pathlib import Path
 from typing import Any
 
 
+def _default_mode(directory: bool) -> int:
+    """The mode a plain ``open``/``mkdir`` would give: 0o666 / 0o777 less the umask
+    (``mkstemp``/``mkdtemp`` make owner-only temporaries, which must not leak into
+    the outputs)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
+
+
+def _remove_stale(path: Path) -> None:
+    """Temporaries of ``path`` left by a writer that was killed (``kill -9``)."""
+    for p in path.parent.glob(f".{path.name}.*"):
+        if p.name.endswith((".tmp", ".old")):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
@@ -33,6 +49,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            os.chmod(tmp_path, _default_mode(False))
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
@@ -56,13 +74,16 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
 
     Used for outputs made of several files (a fit, a sequence): readers see either
     the old folder or the complete new one.  An existing ``path`` is moved aside and
-    deleted only after the new folder is in place.
+    deleted only after the new folder is in place.  Temporaries of ``path`` that a
+    killed writer left behind are removed first.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        os.chmod(tmp, _default_mode(True))
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
             os.replace(path, old / "d")
