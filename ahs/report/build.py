@@ -1,0 +1,440 @@
+"""``ahs report``: a self-contained HTML report from study and fit outputs only.
+
+Inputs are study output folders (``outputs/<name>/`` with ``config.json`` and
+``summary.json``, written by ``ahs run``) or single fit folders (``result.json``,
+written by ``ahs fit``).  Nothing is recomputed but pictures: the observed depth is
+read from the fitted sequence, the model's depth is the fit's posed surface
+(``frames/<stem>.ply``) ray-cast with the project's renderer, and the meshes are
+rendered with Mitsuba.  The report is one HTML file with every image embedded, so it
+can be mailed, committed and opened anywhere.
+
+Sections per study kind: ``comparison`` (summary table with 95 % intervals over
+subjects, accuracy by condition, timings, per-fit table, an example sequence with
+depth residuals, meshes and convergence, posteriors where sampled), ``calibration``
+(coverage, calibration curve, bias against posterior width, per-subject table, an
+example), ``convergence`` (energy curves); then the configs and versions.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ahs.errors import InputError
+from ahs.report import figures as fg
+from ahs.report.html import Report, Section
+
+#: Frames of an example fit shown as depth comparisons.
+EXAMPLE_FRAMES = 3
+#: Sampled fits whose posterior is shown in full.
+EXAMPLE_POSTERIORS = 2
+#: Camera of the rest-pose renders: the rest frame has the fingers along +y; looking
+#: along +z shows the palm with the fingers up.
+REST_VIEW = {"view_dir": (0.0, 0.0, 1.0), "up": (0.0, 1.0, 0.0)}
+METHOD_LABELS = {"correspondence": "correspondence (Taylor et al. 2014)", "render": "render-and-compare",
+                 "both": "correspondence + render-and-compare", "lifted": "lifted LM", "icp": "ICP alternation"}
+
+
+# -- inputs --------------------------------------------------------------------------------------
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"unreadable JSON ({exc})", path) from None
+
+
+def _classify(path: Path) -> str:
+    """"study" or "fit", or a one-line error naming the folder."""
+    if not path.exists():
+        raise InputError("no such folder", path)
+    if not path.is_dir():
+        raise InputError("not a folder (expected a study output folder or a fit folder)", path)
+    if (path / "summary.json").is_file() and (path / "config.json").is_file():
+        return "study"
+    if (path / "result.json").is_file():
+        return "fit"
+    raise InputError("neither a study output folder (config.json, summary.json) nor a fit folder "
+                     "(result.json); run 'ahs run' or 'ahs fit' first", path)
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def _ci(m: dict[str, Any], digits: int = 2) -> str:
+    """"mean [lo, hi]" of a :func:`ahs.study.summary.mean_ci` record."""
+    if not m or m.get("mean") is None:
+        return "–"
+    if m.get("n", 0) < 2:
+        return f"{m['mean']:.{digits}f}"
+    return f"{m['mean']:.{digits}f} [{m['lo']:.{digits}f}, {m['hi']:.{digits}f}]"
+
+
+def _method(m: str) -> str:
+    return METHOD_LABELS.get(m, m)
+
+
+# -- pictures of one fit -----------------------------------------------------------------------
+def _sequence_of(fit_dir: Path, doc: dict[str, Any]) -> Path | None:
+    """The fitted sequence: as recorded, or beside the study (``sequences/<name>``)."""
+    seq = Path(str(doc.get("sequence", "")))
+    if seq.is_dir():
+        return seq
+    cand = fit_dir.parent.parent / "sequences" / seq.name
+    return cand if cand.is_dir() else None
+
+
+def depth_comparisons(sec: Section, fit_dir: Path, doc: dict[str, Any], n: int = EXAMPLE_FRAMES) -> None:
+    """Observed against rendered depth, and the residual map, for ``n`` frames."""
+    from ahs.io.ply import read_ply
+    from ahs.io.sequence import read_sequence
+    from ahs.segment import segment_sequence
+    from ahs.sensor.render import DepthRenderer
+
+    seq_path = _sequence_of(fit_dir, doc)
+    if seq_path is None:
+        sec.paragraph(f"The fitted sequence {doc.get('sequence')} is not there; no depth comparison.")
+        return
+    seq = read_sequence(seq_path)
+    masks = segment_sequence(seq)
+    stems = list(doc.get("stems", []))
+    pick = sorted({stems[int(round(k))] for k in np.linspace(0, len(stems) - 1, min(n, len(stems)))},
+                  key=stems.index) if stems else []
+    rows = []
+    for stem in pick:
+        i = seq.stems.index(stem)
+        obs = seq.depth(i) * 1000.0 * masks[i]
+        mesh = read_ply(fit_dir / "frames" / f"{stem}.ply")
+        r = DepthRenderer(seq.intrinsics)
+        r.add_mesh("hand", mesh.vertices, mesh.faces)
+        ren = r.render().depth * 1000.0
+        st = fg.residual_stats(obs, ren)
+        png = fg.depth_comparison_figure(obs, ren, residual_limit_mm=8.0,
+                                         title=fit_dir.name, stem=f"frame {stem}")
+        sec.figure(png, caption=(
+            f"Frame {stem} of {seq_path.name}: the segmented observed depth (left), the fitted model's "
+            f"depth ray-cast at the sensor's intrinsics (middle) and rendered minus observed depth where "
+            f"both exist (right; blue: model in front, red: model behind, clipped at ±8 mm). "
+            f"Median |residual| {st['median_abs_mm']:.2f} mm over {st['n_overlap']} pixels; "
+            f"{100 * st['frac_rendered_only']:.1f} % of the model's pixels fall outside the observed hand, "
+            f"{100 * st['frac_observed_only']:.1f} % of the observed hand is not covered by the model."),
+            alt=f"depth comparison, frame {stem}")
+        rows.append([stem, st["n_overlap"], st["median_abs_mm"], 100 * st["frac_rendered_only"],
+                     100 * st["frac_observed_only"]])
+    if rows:
+        sec.table(["frame", "pixels in both", "median |residual| (mm)", "model-only pixels (%)",
+                   "data-only pixels (%)"], rows,
+                  caption=f"Depth residuals of {fit_dir.name} on the frames shown above.")
+
+
+def mesh_renders(sec: Section, fits: dict[str, Path], truth: Path | None) -> None:
+    """Mitsuba renders of the fitted rest surfaces (and of the true one)."""
+    from ahs.io.ply import read_ply
+    from ahs.report.mesh_render import render_mesh_png
+
+    items = [(label, d / "rest.ply") for label, d in fits.items()]
+    if truth is not None and truth.is_file():
+        items.append(("ground truth", truth))
+    for label, ply in items:
+        if not ply.is_file():
+            continue
+        m = read_ply(ply)
+        sec.figure(render_mesh_png(m.vertices, m.faces, width=420, height=320, **REST_VIEW),
+                   caption=(f"The {label} rest-pose surface ({len(m.faces)} triangles of the limit surface), "
+                            "rendered with Mitsuba 3 (diffuse, two lights); the same camera framing for "
+                            "every mesh of this section, the hand seen from the palm side of the rest frame."),
+                   alt=f"render of the {label} surface")
+
+
+def convergence(sec: Section, fits: dict[str, Path]) -> None:
+    """Energy against LM iteration, one curve per fit and stage (energies of different
+    stages are in different units, so each stage is its own figure)."""
+    by_stage: dict[str, dict[str, list[float]]] = {}
+    for label, d in fits.items():
+        doc = _read_json(d / "result.json")
+        for h in doc.get("history", []):
+            if "energy" not in h or h.get("energy") is None:
+                continue
+            stage = "render-and-compare" if h.get("stage") == "render" else "correspondence"
+            by_stage.setdefault(stage, {}).setdefault(label, []).append(float(h["energy"]))
+    for stage, hist in by_stage.items():
+        unit = ("supplement weights, cm units" if stage == "correspondence"
+                else "render energy, weights of render_energy.py")
+        sec.figure(fg.convergence_figure(hist, xlabel="LM iteration", ylabel=f"energy ({unit})"),
+                   caption=(f"Convergence of the {stage} stage: total energy after each LM iteration "
+                            f"(log scale; the stages' energies are not comparable with each other)."),
+                   alt=f"{stage} convergence")
+
+
+def posterior_section(sec: Section, fit_dir: Path) -> None:
+    """The shape posterior of a fit: table, corner plot, surface sd."""
+    from ahs.io.ply import read_ply
+    from ahs.report.mesh_render import render_mesh_png
+
+    pdir = fit_dir / "posterior"
+    doc = _read_json(pdir / "summary.json")
+    rows = []
+    for name, q in doc.get("quantities", {}).items():
+        mc, la = q["mcmc"], q["laplace"]
+        rows.append([name, mc["mean"], mc["sd"], mc.get("q05"), mc.get("q95"), la["sd"],
+                     q.get("truth"), None if "truth" not in q else ("yes" if mc.get("in90") else "no")])
+    sec.paragraph(
+        f"emcee: {doc.get('walkers')} walkers × {doc.get('iterations')} steps; integrated autocorrelation "
+        f"time τ_max {_fmt(doc.get('tau_max'), 1)} steps ({'long enough' if doc.get('long_enough') else 'shorter than 50 τ'}); "
+        f"mean acceptance {_fmt(doc.get('acceptance_mean'), 2)}; likelihood {doc.get('likelihood', {}).get('kind', '?')}.")
+    sec.table(["quantity", "mean (mm)", "sd (mm)", "5 % (mm)", "95 % (mm)", "Laplace sd (mm)", "truth (mm)",
+               "truth in 90 %"], rows,
+              caption=f"Posterior of the derived lengths of {fit_dir.name} (MCMC; Laplace sd beside it; the "
+                      "truth where the sequence is simulated).")
+    if (pdir / "corner.png").is_file():
+        sec.figure(pdir / "corner.png", caption=(
+            f"Corner plot of the seven shape parameters of {fit_dir.name} (log-factors about the fit; "
+            "marginals on the diagonal, pairwise 2-D histograms below)."), alt="corner plot")
+    if (pdir / "surface_sd.ply").is_file():
+        m = read_ply(pdir / "surface_sd.ply")
+        sd = m.scalars.get("sd_mm")
+        if sd is not None:
+            colours, lo, hi = fg.sequential_colours(np.asarray(sd))
+            sec.figure(render_mesh_png(m.vertices, m.faces, width=420, height=320, colors=colours, **REST_VIEW),
+                       caption=(f"Posterior sd of the rest surface of {fit_dir.name} per vertex, from "
+                                f"{lo:.2f} mm (dark) to {hi:.2f} mm (bright), viridis colour map; "
+                                f"mean {float(np.mean(sd)):.2f} mm."), alt="surface sd")
+
+
+def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = None,
+                truth: Path | None = None) -> None:
+    """Everything about one fit folder."""
+    doc = _read_json(fit_dir / "result.json")
+    sec = parent.section(title or f"Fit {fit_dir.name}")
+    m = doc.get("metrics", {})
+    gt = m.get("gt", {})
+    rows = [["E_d2m (mm)", m.get("E_d2m_mm")], ["E_m2d (px)", m.get("E_m2d_px")]]
+    for k, lab in (("surface_mean_mm", "surface error, both directions (mm)"),
+                   ("fit_to_true_p95_mm", "surface error fit to true, 95th pct. (mm)"),
+                   ("bone_length_mae_mm", "bone-length error, mean abs. (mm)")):
+        if k in gt:
+            rows.append([lab, gt[k]])
+    rows.append(["fit time (s)", doc.get("timings", {}).get("fit_s")])
+    sec.table(["measure", "value"], rows,
+              caption=f"{_method(doc.get('method', ''))} fit of {len(doc.get('stems', []))} frames.")
+    depth_comparisons(sec, fit_dir, doc)
+    seq = _sequence_of(fit_dir, doc)
+    mesh_renders(sec, {_method(doc.get("method", "")): fit_dir},
+                 truth if truth is not None else (seq / "gt" / "rest.ply" if seq else None))
+    convergence(sec, {fit_dir.name: fit_dir})
+    if (fit_dir / "posterior" / "summary.json").is_file():
+        posterior_section(sec.section(f"Shape posterior of {fit_dir.name}"), fit_dir)
+
+
+# -- study kinds ---------------------------------------------------------------------------------
+def _measure_header(summary: dict[str, Any], keys: list[str]) -> list[str]:
+    ms = summary.get("measures", {})
+    return [f"{ms.get(k, {}).get('label', k)} ({ms.get(k, {}).get('unit', '')})" for k in keys]
+
+
+def comparison_sections(sec: Section, root: Path, summary: dict[str, Any]) -> None:
+    rows_all = summary.get("runs", [])
+    simulated = any(r.get("subject") is not None for r in rows_all)
+    keys = [k for k in summary.get("measures", {}) if any(r.get(k) is not None for r in rows_all)]
+    multi_variant = len({r["variant"] for r in rows_all}) > 1
+    s = sec.section("Summary")
+    s.paragraph(("Mean over the study's sequences and, in brackets, the 95 % Student-t interval of the mean "
+                 "over subjects" if simulated else "Mean over the sequences") +
+                ". E_d2m and E_m2d are the metrics of Tkach et al. 2016/2017 (CONTRACT.md); the surface and "
+                "bone-length errors compare with the simulator's ground truth.")
+    table = []
+    for g in summary.get("by_method", []):
+        table.append(([g["variant"]] if multi_variant else []) + [_method(g["method"]), g["n"]] +
+                     [_ci(g["measures"][k]) for k in keys])
+    s.table((["variant"] if multi_variant else []) + ["method", "fits"] + _measure_header(summary, keys), table,
+            caption="Accuracy and time per " + ("variant and " if multi_variant else "") + "method.")
+    conds = summary.get("conditions", {})
+    if len(conds.get("noise", [])) > 1 or len(conds.get("frames", [])) > 1:
+        c = sec.section("Accuracy by condition")
+        for k in [k for k in ("surface_mean_mm", "bone_length_mae_mm", "E_d2m_mm", "fit_s") if k in keys]:
+            groups: dict[str, dict[str, tuple[float, float, float]]] = {}
+            for g in summary.get("by_condition", []):
+                mk = g["measures"][k]
+                if mk["mean"] is None:
+                    continue
+                series = (f"{g['variant']}: " if multi_variant else "") + _method(g["method"])
+                groups.setdefault(series, {})[f"{g['noise']}, {g['frames']} frames"] = (mk["mean"], mk["lo"], mk["hi"])
+            lab, unit = summary["measures"][k]["label"], summary["measures"][k]["unit"]
+            c.figure(fg.accuracy_figure(groups, ylabel=f"{lab} ({unit})", title=f"{lab} by noise and frame count"),
+                     caption=(f"{lab} ({unit}) per method for each noise level and number of frames: mean over "
+                              "subjects with its 95 % Student-t interval (error bars)."),
+                     alt=f"{k} by condition")
+        trows = [([g["variant"]] if multi_variant else []) + [_method(g["method"]), g["noise"], g["frames"], g["n"]]
+                 + [_ci(g["measures"][k]) for k in keys] for g in summary.get("by_condition", [])]
+        c.table((["variant"] if multi_variant else []) + ["method", "noise", "frames", "fits"] +
+                _measure_header(summary, keys), trows,
+                caption="Accuracy and time per method and condition, mean [95 % interval over subjects].")
+    p = sec.section("Every fit")
+    p.table(["fit", "method"] + (["variant"] if multi_variant else []) + _measure_header(summary, keys) +
+            (["posterior sd (mm)"] if any("posterior_sd_mm" in r for r in rows_all) else []),
+            [[r["fit"], r["method"]] + ([r["variant"]] if multi_variant else []) + [r.get(k) for k in keys] +
+             ([r.get("posterior_sd_mm")] if any("posterior_sd_mm" in x for x in rows_all) else [])
+             for r in rows_all],
+            caption="Every fit of the study (posterior sd: median over the derived lengths, where sampled).")
+    _example(sec, root, rows_all)
+
+
+def _example(sec: Section, root: Path, rows: list[dict[str, Any]]) -> None:
+    """The first sequence's fits in detail, and the sampled posteriors."""
+    if not rows:
+        return
+    first = rows[0]["sequence"]
+    fits = {(f"{r['variant']}: " if r["variant"] != "default" else "") + _method(r["method"]): root / "fits" / r["fit"]
+            for r in rows if r["sequence"] == first}
+    ex = sec.section(f"Example: sequence {first}")
+    ex.paragraph(f"The fits of sequence {first} in detail; every other sequence has the same outputs under "
+                 f"{root.name}/fits/.")
+    for label, d in fits.items():
+        depth_comparisons(ex.section(f"Depth residuals: {label}"), d, _read_json(d / "result.json"), n=EXAMPLE_FRAMES)
+    seq_gt = root / "sequences" / first / "gt" / "rest.ply"
+    mesh_renders(ex.section("Fitted surfaces"), fits, seq_gt if seq_gt.is_file() else None)
+    convergence(ex.section("Convergence"), fits)
+    sampled = [root / "fits" / r["fit"] for r in rows if (root / "fits" / r["fit"] / "posterior" / "summary.json").is_file()]
+    for d in sampled[:EXAMPLE_POSTERIORS]:
+        posterior_section(sec.section(f"Shape posterior: {d.name}"), d)
+
+
+def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> None:
+    cov, emp, bias = summary.get("coverage_gaussian", {}), summary.get("coverage_quantile", {}), summary.get("bias", {})
+    s = sec.section("Coverage")
+    s.paragraph(
+        f"{summary.get('subjects', 0)} simulated subjects; for each, the shape posterior's central intervals of the "
+        "six derived lengths (five digits, mean metacarpal) are checked against the simulator's truth. A calibrated "
+        "posterior contains the truth in 50 % of the cases at the 50 % level and in 90 % at the 90 % level.")
+    rows = []
+    for tag, label in (("mcmc", "MCMC (emcee)"), ("laplace", "Laplace")):
+        c, e = cov.get(tag, {}), emp.get(tag, {})
+        rows.append([label, c.get("n"), e.get("in50"), e.get("in90"), c.get("in50"), c.get("in90"),
+                     c.get("median_abs_z"), c.get("sd_factor_for_90")])
+    s.table(["posterior", "cases", "in 50 % (quantiles)", "in 90 % (quantiles)", "in 50 % (Gaussian)",
+             "in 90 % (Gaussian)", "median |z|", "sd factor for 90 %"], rows,
+            caption="Fraction of true lengths inside the posterior's central intervals (empirical quantiles of the "
+                    "chain, and mean ± z sd), the median |z-score| of the truth, and how much wider the posterior "
+                    "would have to be for 90 % coverage.")
+    if (root / "calibration.png").is_file():
+        s.figure(root / "calibration.png", caption=(
+            "Calibration curve: the fraction of true lengths inside the central interval against the interval's "
+            "nominal level (Gaussian intervals from each posterior's mean and sd); the diagonal is perfect "
+            "calibration, below it the posterior is over-confident."), alt="calibration curve")
+    me = bias.get("mean_error_mm", {})
+    if me:
+        s.paragraph(
+            f"Why: the fitted lengths are off by {_ci(me)} mm on average (posterior mean minus truth, mean "
+            f"[95 % interval]; sd {_fmt(bias.get('error_sd_mm'))} mm, mean |error| "
+            f"{_fmt(bias.get('mean_abs_error_mm'))} mm), while the posterior sd is "
+            f"{_fmt(bias.get('median_posterior_sd_mm'))} mm (median). The likelihood knows the sensor noise only; "
+            "the fit's systematic error (fixed poses, model error) is not in it.")
+    per = cov.get("mcmc", {}).get("per_quantity_in90", {})
+    if per:
+        s.table(["quantity", "in 90 % (MCMC, Gaussian)", "in 90 % (Laplace, Gaussian)"],
+                [[k, v, cov.get("laplace", {}).get("per_quantity_in90", {}).get(k)] for k, v in per.items()],
+                caption="Coverage at the 90 % level per derived length.")
+    runs = summary.get("runs", [])
+    rows = []
+    for r in runs:
+        for q, v in r["quantities"].items():
+            mc = v["mcmc"]
+            rows.append([r["run"], q, v["truth"], mc["mean"], mc["sd"], (v["truth"] - mc["mean"]) / max(mc["sd"], 1e-12),
+                         v["laplace"]["sd"]])
+    p = sec.section("Per subject")
+    p.table(["fit", "quantity", "truth (mm)", "posterior mean (mm)", "posterior sd (mm)", "z of the truth",
+             "Laplace sd (mm)"], rows, caption="Every subject and derived length.")
+    fits = summary.get("fits", [])
+    if fits:
+        from ahs.study.summary import MEASURES, mean_ci
+
+        keys = [k for k in MEASURES if any(r.get(k) is not None for r in fits)]
+        a = sec.section("Fit accuracy")
+        a.table(["fits"] + [f"{MEASURES[k][0]} ({MEASURES[k][1]})" for k in keys],
+                [[len(fits)] + [_ci(mean_ci(r.get(k) for r in fits)) for k in keys]],
+                caption="Accuracy of the fits the posteriors are built on: mean [95 % interval over subjects].")
+        _example(sec, root, fits[:1])
+
+
+def convergence_sections(sec: Section, root: Path, summary: dict[str, Any]) -> None:
+    s = sec.section("Convergence")
+    if (root / summary.get("figure", "convergence.png")).is_file():
+        s.figure(root / summary.get("figure", "convergence.png"), caption=(
+            "Total energy against LM iteration (left) and wall-clock time (right) for each sequence, lifted "
+            "correspondences (blue) against the ICP alternation (orange); log scale."), alt="convergence")
+    s.table(["fit", "solver", "iterations", "final energy", "E_d2m (mm)", "E_m2d (px)", "fit time (s)"],
+            [[r["run"], _method(r["method"]), r["iterations"], r["final_energy"], r["E_d2m_mm"], r["E_m2d_px"],
+              r["fit_s"]] for r in summary.get("runs", [])],
+            caption="Final energies, metrics and time per fit.")
+
+
+KIND_SECTIONS = {"comparison": comparison_sections, "calibration": calibration_sections,
+                 "convergence": convergence_sections}
+
+
+def study_section(rep: Report, root: Path) -> dict[str, Any]:
+    config = _read_json(root / "config.json")
+    summary = _read_json(root / "summary.json")
+    cfg = config.get("config", {})
+    kind = cfg.get("kind", summary.get("kind"))
+    if kind not in KIND_SECTIONS:
+        raise InputError(f"unknown study kind {kind!r}", root / "config.json")
+    sec = rep.section(f"Study {cfg.get('name', root.name)}")
+    src = config.get("source", "")
+    sec.paragraph(f"{cfg.get('description', '')} Kind: {kind}. Regenerate with: ahs run {src}"
+                  + (" --smoke" if config.get("smoke") else "") + f"; then ahs report {root}.")
+    KIND_SECTIONS[kind](sec, root, summary)
+    return config
+
+
+def _git(args: list[str]) -> str | None:
+    try:
+        r = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                           timeout=5)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | Path, title: str | None = None,
+                 pdf: bool = False) -> Path:
+    """Write ``out/index.html`` (and ``out/report.pdf`` with ``pdf``) for the given study
+    or fit folders; returns the HTML's path.  Bad inputs fail before anything is written."""
+    paths = [Path(p) for p in inputs]
+    if not paths:
+        raise InputError("no outputs to report on")
+    kinds = [_classify(p) for p in paths]
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError("the report folder is a file", out)
+    names = [p.name for p in paths]
+    rep = Report(title or ("ahs report: " + ", ".join(names)))
+    provenance = []
+    for p, k in zip(paths, kinds):
+        if k == "study":
+            provenance.append((p.name, study_section(rep, p)))
+        else:
+            fit_section(rep, p)
+            doc = _read_json(p / "result.json")
+            provenance.append((p.name, {"config": doc.get("config"), "versions": doc.get("versions")}))
+    prov = rep.section("Configurations and versions")
+    prov.paragraph("The resolved configuration and the software versions that made each input "
+                   f"(report built by ahs {_git(['describe', '--always', '--dirty']) or 'outside a git checkout'}).")
+    for name, doc in provenance:
+        prov.details(f"{name}: configuration and versions", json.dumps(doc, indent=2, sort_keys=True))
+    out.mkdir(parents=True, exist_ok=True)
+    index = out / "index.html"
+    rep.write(index)
+    if pdf:
+        from ahs.report.browser import print_pdf
+
+        print_pdf(index, out / "report.pdf")
+    return index
