@@ -3,7 +3,6 @@
 #   make test   create the environment (first time) and run the whole test suite
 VENV ?= .venv
 STAMP := $(VENV)/.ahs-installed
-DEMO_OUT ?= outputs/demo
 
 .PHONY: setup demo test clean
 
@@ -14,7 +13,7 @@ $(STAMP): pyproject.toml scripts/setup.sh
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/ahs demo --out $(DEMO_OUT)
+	$(VENV)/bin/ahs run experiments/quickstart.toml
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest

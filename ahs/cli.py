@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -67,15 +68,28 @@ def _build_parser() -> argparse.ArgumentParser:
     f.add_argument("--config", type=Path, default=None, help="a TOML file of settings ([data], [init], [correspondence], [render])")
     f.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting, e.g. correspondence.energy.sigma_x=0.25 (repeatable)")
+    f.add_argument("--start", type=Path, default=None, metavar="FIT",
+                   help="start from this earlier fit of the same sequence instead of the automatic "
+                        "initialisation (with --method both: refine a correspondence fit)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
 
     r = sub.add_parser("run", help="run (or resume) an experiment config")
     r.add_argument("config", type=Path, help="an experiments/*.toml file")
+    r.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the tasks on this Dask distributed scheduler (e.g. tcp://host:8786); "
+                        "default: local processes")
     r.add_argument("--force", action="store_true", help="redo finished tasks")
+    r.add_argument("--no-report", action="store_true", help="do not build outputs/<name>/report/")
     r.add_argument("--smoke", action="store_true", help="the config's small [smoke] size")
     r.add_argument("--outputs", type=Path, default=Path("outputs"), help="outputs root (default outputs/)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting of the experiment (repeatable)")
+
+    rp = sub.add_parser("report", help="build a self-contained HTML report from study or fit outputs")
+    rp.add_argument("outputs", type=Path, nargs="+", help="study output folders (outputs/<name>) or fit folders")
+    rp.add_argument("--out", type=Path, required=True, help="the report folder (index.html is written there)")
+    rp.add_argument("--title", default=None, help="the report's title")
+    rp.add_argument("--pdf", action="store_true", help="also print it to report.pdf (headless Chromium)")
 
     sm = sub.add_parser("sample", help="sample the shape posterior of a fit (writes FIT/posterior/)")
     sm.add_argument("fit", type=Path, help="a fit folder written by 'ahs fit'")
@@ -107,8 +121,8 @@ def _build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--steps", type=int, default=600, help="ensemble steps of the timed run (default 600)")
     bs.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
 
-    d = sub.add_parser("demo", help="the main job on the built-in template")
-    d.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    d = sub.add_parser("demo", help="the main job: experiments/quickstart.toml (simulate, fit, sample, report)")
+    d.add_argument("--outputs", type=Path, default=Path("outputs"), help="outputs root (default outputs/)")
     return p
 
 
@@ -151,16 +165,20 @@ def _simulate(args: argparse.Namespace) -> int:
 
 def _segment(args: argparse.Namespace) -> int:
     from ahs.io.sequence import read_sequence
-    from ahs.segment import save_masks, segment_sequence
+    from ahs.segment import no_hand_summary, save_masks, segment_frames
 
     if args.out.resolve() == args.seq.resolve():
         raise InputError("write the masks to another folder than the sequence", args.out)
     seq = read_sequence(args.seq)
-    masks = segment_sequence(seq)
+    masks, _, failed = segment_frames(seq)
+    if len(failed) == len(seq.stems):
+        raise InputError(f"no usable frame: no hand found in any frame ({no_hand_summary(seq, failed)})", seq.path)
+    for stem, why in failed.items():
+        warnings.warn(f"{seq.frame_path(seq.stems.index(stem))}: {why}; its mask is empty")
     save_masks(seq, masks, args.out)
     px = masks.reshape(len(masks), -1).sum(axis=1)
-    print(f"ahs: segmented {len(seq.stems)} frames of {args.seq} (hand pixels {px.min()}-{px.max()}); "
-          f"masks and overlays in {args.out}")
+    print(f"ahs: segmented {len(seq.stems)} frames of {args.seq} (hand pixels {px.min()}-{px.max()}"
+          + (f"; {len(failed)} without a hand" if failed else "") + f"); masks and overlays in {args.out}")
     return 0
 
 
@@ -168,7 +186,7 @@ def _fit(args: argparse.Namespace) -> int:
     from ahs.fit.run import load_fit_config, run_fit
 
     cfg = load_fit_config(args.config, args.overrides)
-    m = run_fit(args.seq, args.out, args.method, cfg, quiet=args.quiet)
+    m = run_fit(args.seq, args.out, args.method, cfg, quiet=args.quiet, start=args.start)
     line = f"ahs: wrote {args.out}: E_d2m {m['E_d2m_mm']:.2f} mm, E_m2d {m['E_m2d_px']:.2f} px"
     gt = m.get("gt")
     if gt:
@@ -181,16 +199,35 @@ def _fit(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from ahs.study.runner import run_experiment
 
+    if not args.config.is_file():
+        raise InputError("no such experiment file", args.config)
     summary = run_experiment(args.config, args.overrides, force=args.force, smoke=args.smoke,
-                             outputs=args.outputs)
-    print(f"ahs: {summary['experiment']}: {len(summary['runs'])} runs summarised")
+                             outputs=args.outputs, scheduler=args.scheduler,
+                             report=False if args.no_report else None)
+    line = f"ahs: {summary['experiment']}: {len(summary['runs'])} runs summarised"
+    if summary.get("report"):
+        line += f"; report: {summary['report']}"
+    print(line)
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from ahs.report.build import build_report
+
+    index = build_report(args.outputs, args.out, title=args.title, pdf=args.pdf)
+    print(f"ahs: wrote {index}" + (f" and {index.parent / 'report.pdf'}" if args.pdf else ""))
     return 0
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from ahs.demo import run_demo
+    from ahs.study.runner import run_experiment
 
-    return run_demo(args.out)
+    config = Path(__file__).resolve().parents[1] / "experiments" / "quickstart.toml"
+    if not config.is_file():
+        raise InputError("the quickstart config is not there (ahs demo runs from a checkout of ahs)", config)
+    args.config, args.force, args.smoke, args.scheduler, args.no_report = config, False, False, None, False
+    args.overrides = []
+    return _run(args)
 
 
 def _sample(args: argparse.Namespace) -> int:
@@ -227,9 +264,17 @@ def _bench_render(args: argparse.Namespace) -> int:
     return main_render(args)
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+    """Warnings as ``ahs: warning: <message>``, one line each (no source line)."""
+    text = " ".join(str(message).split())
+    print(f"ahs: warning: {text}", file=sys.stderr if file is None else file, flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    if not args.debug:
+        warnings.showwarning = _one_line_warning
     handlers = {
         ("model", "export"): _model_export,
         ("model", "check"): _model_check,
@@ -237,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("segment", None): _segment,
         ("fit", None): _fit,
         ("run", None): _run,
+        ("report", None): _report,
         ("demo", None): _demo,
         ("bench", "render"): _bench_render,
         ("bench", "sample"): _bench_sample,
@@ -251,8 +297,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"ahs: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("ahs: interrupted", file=sys.stderr)
+        print("ahs: interrupted; finished work is kept, run the same command again to resume", file=sys.stderr)
         return 130
+    except FloatingPointError as exc:
+        if args.debug:
+            raise
+        print(f"ahs: error: numerical failure: {exc} (rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback under --debug
+        if args.debug:
+            raise
+        text = " ".join(str(exc).split())
+        print(f"ahs: internal error: {type(exc).__name__}: {text} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

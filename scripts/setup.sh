@@ -41,6 +41,19 @@ else
     fi
 fi
 
+# Headless Chromium checks that generated reports render (tests/report) and prints
+# them to PDF (ahs report --pdf).  Optional: without it those tests skip.
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+    if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+        echo "ahs setup: installing Debian's chromium (headless report checks)"
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null \
+            || echo "ahs setup: chromium could not be installed; the report rendering tests will skip" >&2
+    else
+        echo "ahs setup: no chromium (needs apt-get as root); the report rendering tests will skip" >&2
+    fi
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
     "$PY" -m venv "$VENV"
 fi

@@ -47,10 +47,30 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """The hand model fitted.
+
+    Attributes:
+        surface: "loop" (the Loop subdivision limit surface, the paper's model) or
+            "linear" (the piecewise-linear control mesh; the ablation of Taylor et al.
+            2014, Sec. 5).
+    """
+
+    surface: str = "loop"
+
+    def __post_init__(self) -> None:
+        from ahs.model.hand import SURFACES
+
+        if self.surface not in SURFACES:
+            raise ValueError(f"surface must be one of {', '.join(SURFACES)}, got {self.surface!r}")
+
+
+@dataclass(frozen=True)
 class FitConfig:
-    """Everything ``ahs fit`` can be told (TOML sections ``[data]``, ``[init]``,
+    """Everything ``ahs fit`` can be told (TOML sections ``[model]``, ``[data]``, ``[init]``,
     ``[correspondence]``, ``[correspondence.energy]``, ``[render]``, ``[render.energy]``)."""
 
+    model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     init: InitConfig = field(default_factory=InitConfig)
     correspondence: CorrespondenceConfig = field(default_factory=CorrespondenceConfig)
@@ -73,8 +93,16 @@ def run_fit(
     method: str = "correspondence",
     config: FitConfig | None = None,
     quiet: bool = False,
+    start: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Fit the hand model to a sequence and write ``out``; returns the metrics."""
+    """Fit the hand model to a sequence and write ``out``; returns the metrics.
+
+    ``start`` is an earlier fit folder of the same sequence: its parameters replace
+    the automatic initialisation.  With ``method="both"`` and a correspondence fit as
+    ``start``, only the render-and-compare stage runs, and the correspondence stage's
+    record (metrics, energies, timings, history) is taken from ``start``; ``fit_s``
+    then counts both stages.
+    """
     from ahs.fit.data import prepare_data
     from ahs.fit.init import initialise
     from ahs.fit.result import compute_metrics, write_fit
@@ -88,28 +116,36 @@ def run_fit(
     if out.exists() and not out.is_dir():
         raise InputError("output path exists and is not a folder", out)
     t0 = time.perf_counter()
+    # Everything about the input is checked before the first progress line, so bad
+    # input gives one line only; skipped frames are announced by the readers' warnings.
     seq = read_sequence(seq_path)
-    _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}", quiet)
     data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed)
-    for stem, why in data.skipped:
-        _stage(f"warning: frame {stem} skipped ({why})", False)
-    if data.n_frames == 0:
-        raise InputError("no usable frame (no hand found in any frame)", seq.path)
-    _stage(f"segmented {data.n_frames} frames, {cfg.data.n_points} points each, {data.handedness} hand", quiet)
-    model = load_hand(data.handedness)
+    _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}; "
+           f"segmented {data.n_frames} frames ({len(data.skipped)} skipped), {cfg.data.n_points} points each, "
+           f"{data.handedness} hand", quiet)
+    model = load_hand(data.handedness, cfg.model.surface)
     t1 = time.perf_counter()
-    init, info = initialise(model, data, cfg.init, return_info=True)
+    first = _start_outcome(start, method, data, model) if start is not None else None
+    if first is not None:
+        init, info = first.params, {"start": str(start)}
+        _stage(f"starting from {start}", quiet)
+    else:
+        init, info = initialise(model, data, cfg.init, return_info=True)
     t2 = time.perf_counter()
     _stage(f"initialised (scale {init.kappa[0]:.3f}) in {t2 - t1:.1f} s", quiet)
     cb = None if quiet else print_progress
     stages: dict[str, Any] = {}
     timings: dict[str, float] = {"prepare_s": t1 - t0, "init_s": t2 - t1}
-    params, outcome = init, None
-    if method in ("correspondence", "both"):
+    params, outcome = init, first
+    start_fit_s = float(first.timings.get("fit_s", 0.0)) if first is not None else 0.0
+    record = first.extra.pop("_stage_record") if first is not None else None
+    if record is not None and method == "both":
+        stages["correspondence"] = record
+    elif method in ("correspondence", "both"):
         _stage("correspondence fit (lifted LM)", quiet)
         outcome = CorrespondenceFitter(cfg.correspondence, callback=cb).fit(model, data, params)
         params = outcome.params
-    if method == "both":
+    if method == "both" and "correspondence" not in stages:
         t_m = time.perf_counter()
         stages["correspondence"] = _stage_record(outcome, compute_metrics(model, params, data, seq_path=seq.path))
         timings["correspondence_metrics_s"] = time.perf_counter() - t_m
@@ -135,7 +171,9 @@ def run_fit(
         stages["render"] = _stage_record(outcome, metrics)
         metrics = {**metrics, "stages": stages}
     t4 = time.perf_counter()
-    timings = {**outcome.timings, **timings, "fit_s": t3 - t2, "metrics_s": t4 - t3}
+    timings = {**outcome.timings, **timings, "fit_s": t3 - t2 + start_fit_s, "metrics_s": t4 - t3}
+    if start is not None:
+        timings["start_fit_s"] = start_fit_s
     outcome = dataclasses.replace(
         outcome, method=method, timings=timings, config=to_dict(cfg) | {"method": method},
         extra={**outcome.extra, "init": info},
@@ -144,6 +182,32 @@ def run_fit(
     _stage(f"E_d2m {metrics['E_d2m_mm']:.2f} mm, E_m2d {metrics['E_m2d_px']:.2f} px; wrote {out}", quiet)
     return metrics
 
+
+
+def _start_outcome(start: str | Path, method: str, data: Any, model: Any) -> Any:
+    """An earlier fit of the same frames as a :class:`FitOutcome` to continue from."""
+    from ahs.fit.result import read_fit
+    from ahs.fit.types import FitOutcome
+
+    fit = read_fit(start)
+    if fit.stems != data.stems:
+        raise InputError(f"--start: the fit's frames {list(fit.stems)} are not the sequence's "
+                         f"{list(data.stems)}", Path(start) / "result.json")
+    if fit.handedness != data.handedness:
+        raise InputError(f"--start: a {fit.handedness} hand fit for a {data.handedness} hand sequence",
+                         Path(start) / "result.json")
+    surface = fit.config.get("model", {}).get("surface", "loop")
+    if surface != model.surface_kind:
+        raise InputError(f"--start: fitted with the {surface} surface, this fit uses {model.surface_kind}",
+                         Path(start) / "result.json")
+    if method == "both" and fit.method != "correspondence":
+        raise InputError(f"--start: --method both continues a correspondence fit, this is a "
+                         f"{fit.method!r} fit", Path(start) / "result.json")
+    record = {"metrics": {k: v for k, v in fit.metrics.items() if k not in ("per_frame", "stages")},
+              "energies": dict(fit.energies), "timings": dict(fit.timings)}
+    return FitOutcome(params=fit.params, energies=dict(fit.energies), history=list(fit.history),
+                      timings=dict(fit.timings), method=fit.method, config=fit.config,
+                      extra={**{k: v for k, v in fit.extra.items() if k != "init"}, "_stage_record": record})
 
 
 def _stage_record(outcome: Any, metrics: dict[str, Any]) -> dict[str, Any]:

@@ -142,7 +142,7 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     if data.stems != fit.stems:
         raise InputError(f"the sequence's frames {list(data.stems)} are not the fitted ones {list(fit.stems)}",
                          seq)
-    model = load_hand(fit.handedness)
+    model = load_hand(fit.handedness, fit.config.get("model", {}).get("surface", "loop"))
     space = ShapeSpace.around(model, fit.params)
     _log(f"{fit.path}: {data.n_frames} frames, {len(NAMES)} shape parameters, {cfg.likelihood.kind} likelihood, "
          f"temperature {cfg.likelihood.temperature:g}", quiet)

@@ -1,10 +1,25 @@
 """``ahs run``: one runner for every experiment config.
 
-A study is a list of independent tasks (simulate a sequence, fit it), each writing
-its own folder under ``outputs/<name>/`` atomically; a task whose output exists is
-skipped unless ``force``, so a killed study resumes where it stopped.  Tasks run in
-a ``concurrent.futures`` executor (local processes by default).  When all tasks are
-done, the study's summary (tables, figures) is built from the task outputs only.
+A study is a list of independent :class:`Task` s (simulate a sequence, fit it, sample
+its shape posterior), each writing its own output under ``outputs/<name>/``
+atomically.  A task whose output exists is skipped unless ``force``, so a killed
+study resumes where it stopped.  Tasks go to a ``concurrent.futures`` executor as soon
+as the tasks they need are done: local processes by default
+(:class:`~concurrent.futures.ProcessPoolExecutor`), or a Dask distributed cluster
+when ``scheduler`` names one (``tcp://host:8786``).  Every task is a plain function of
+JSON-able arguments, seeded, and runs single-threaded, so the same study gives the same
+numbers on either.  When all tasks are done, the study's summary (tables, figures) is
+built from the task outputs only, and then its report.
+
+Output layout::
+
+    outputs/<name>/
+      config.json            the resolved config, its source and the versions
+      sequences/<seq>/        simulated sequences (CONTRACT.md layout, with gt/)
+      fits/<fit>/             one fit each (CONTRACT.md), <fit> = <seq>[_<variant>][_<method>]
+      fits/<fit>/posterior/   shape posteriors (``ahs sample``), where sampled
+      summary.json, *.png     the study's summary
+      report/index.html       the report (``ahs report``)
 """
 
 from __future__ import annotations
@@ -14,22 +29,29 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ahs import __version__
 from ahs.config import to_dict
+from ahs.errors import InputError
 from ahs.io.atomic import write_json
-from ahs.study.config import ExperimentConfig, load_experiment
+from ahs.study.config import ExperimentConfig, fit_settings, load_experiment
 
 
 @dataclass(frozen=True)
 class Task:
-    """One unit of work: ``fn(**kwargs)`` writes ``out`` (a folder) atomically."""
+    """One unit of work: ``fn(**kwargs)`` writes ``out`` atomically.
+
+    Attributes:
+        key: unique name, e.g. "fit s3_left_both"; ``after`` refers to keys.
+        fn: a module-level function (it is sent to worker processes).
+        kwargs: JSON-able arguments.
+        out: the file or folder whose existence means "done".
+        after: keys of the tasks whose outputs this one reads.
+    """
 
     key: str
     fn: Callable[..., Any]
@@ -38,18 +60,49 @@ class Task:
     after: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class SequenceSpec:
+    """One sequence of a study: simulated (with its conditions) or real.
+
+    Attributes:
+        sid: its name in the study (folder name under ``sequences/`` for simulated ones).
+        path: the sequence folder.
+        subject: the simulator's subject seed (None for real sequences).
+        hand, noise, frames: the simulated conditions (None for real sequences).
+    """
+
+    sid: str
+    path: Path
+    subject: int | None = None
+    hand: str | None = None
+    noise: str | None = None
+    frames: int | None = None
+
+
 def _log(msg: str) -> None:
     print(f"ahs run: {msg}", file=sys.stderr, flush=True)
 
 
-def _worker_init() -> None:
-    # Workers fill the cores themselves: one Dr.Jit thread each (FACTS.md).
+_PREPARED = False
+
+
+def _prepare_worker() -> None:
+    """One thread per task for Dr.Jit and BLAS: workers fill the cores themselves
+    (FACTS.md), and single-threaded BLAS makes results identical across executors."""
+    global _PREPARED
+    if _PREPARED:
+        return
     import drjit as dr
+    from threadpoolctl import threadpool_limits
 
     dr.set_thread_count(1)
+    threadpool_limits(1)
+    _PREPARED = True
 
 
 def task_simulate(out: str, spec: dict[str, Any]) -> str:
+    """Write the simulated sequence ``out``."""
+    _prepare_worker()
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
     simulate_sequence(out, SimulationSpec(**spec), quiet=True)
@@ -57,16 +110,20 @@ def task_simulate(out: str, spec: dict[str, Any]) -> str:
 
 
 def task_fit(seq: str, out: str, fit: dict[str, Any], overrides: list[str],
-             method: str = "correspondence") -> str:
+             method: str = "correspondence", start: str | None = None) -> str:
+    """Fit ``seq`` into ``out`` (``ahs fit``), optionally starting from the fit ``start``."""
+    _prepare_worker()
     from ahs.config import apply_overrides, from_dict
     from ahs.fit.run import FitConfig, run_fit
 
     cfg = from_dict(FitConfig, apply_overrides(fit, overrides), where="experiment fit")
-    run_fit(seq, out, method, cfg, quiet=True)
+    run_fit(seq, out, method, cfg, quiet=True, start=start)
     return out
 
 
 def task_sample(fit: str, sample: dict[str, Any]) -> str:
+    """Sample the shape posterior of ``fit`` into ``fit/posterior`` (``ahs sample``)."""
+    _prepare_worker()
     from ahs.config import from_dict
     from ahs.infer.posterior import PosteriorConfig, run_posterior
 
@@ -74,182 +131,245 @@ def task_sample(fit: str, sample: dict[str, Any]) -> str:
     return fit
 
 
-def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool = False) -> None:
-    """Run ``tasks`` in dependency waves; finished outputs are reused unless ``force``."""
-    done = {t.key for t in tasks if not force and t.out.exists()}
-    for t in tasks:
-        if t.key in done:
-            _log(f"{t.key}: done earlier, reused ({t.out})")
-    pending = [t for t in tasks if t.key not in done]
-    own = executor is None
-    ex = executor or ProcessPoolExecutor(max_workers=max(1, min(len(pending), os.cpu_count() or 1)),
-                                         initializer=_worker_init)
+# -- executors --------------------------------------------------------------------------------
+def make_executor(scheduler: str | None, n_tasks: int) -> tuple[Executor, Callable[[], None]]:
+    """The executor for ``scheduler`` and a function that releases it.
+
+    ``None``: local worker processes, one per core (at most ``n_tasks``).  Otherwise the
+    address of a Dask distributed scheduler; its workers need ``ahs`` installed.
+    """
+    if scheduler is None:
+        ex = ProcessPoolExecutor(max_workers=max(1, min(n_tasks, os.cpu_count() or 1)))
+        return ex, lambda: ex.shutdown(wait=True, cancel_futures=True)
     try:
-        while pending:
-            ready = [t for t in pending if all(a in done for a in t.after)]
-            if not ready:
-                raise RuntimeError("task dependencies cannot be met: " + ", ".join(t.key for t in pending))
-            futures = {t.key: ex.submit(t.fn, **t.kwargs) for t in ready}
-            for t in ready:
-                t0 = time.perf_counter()
-                futures[t.key].result()
+        from distributed import Client
+    except ImportError:  # pragma: no cover - dask is a dependency
+        raise InputError("--scheduler needs dask distributed (pip install 'dask[distributed]')") from None
+    try:
+        client = Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise InputError(f"--scheduler: cannot reach a Dask scheduler at {scheduler} ({exc})") from None
+    n = len(client.scheduler_info().get("workers", {}))
+    _log(f"Dask scheduler {scheduler}: {n} workers")
+    ex = client.get_executor(pure=False)
+    # Workers that join later still get work: with none yet, no limit.
+    ex.ahs_slots = sum(w.get("nthreads", 1) for w in client.scheduler_info().get("workers", {}).values()) or None
+
+    def close() -> None:
+        ex.shutdown(wait=False)
+        client.close()
+
+    return ex, close
+
+
+def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool = False,
+              slots: int | None = None) -> None:
+    """Run ``tasks``, each as soon as those it needs are done; finished outputs are
+    reused unless ``force``.
+
+    At most ``slots`` tasks are handed to the executor at once (default: its worker
+    count), so that tasks start in list order and the logged times are run times.  A
+    failing task stops new submissions; the running ones finish (their outputs are
+    kept for the next run) and the first error is raised.
+    """
+    keys = {t.key for t in tasks}
+    for t in tasks:
+        missing = [a for a in t.after if a not in keys]
+        if missing:
+            raise ValueError(f"task {t.key} needs unknown tasks {missing}")
+    done = {t.key for t in tasks if not force and t.out.exists()}
+    n_total, n_reused = len(tasks), len(done)
+    if n_reused:
+        _log(f"{n_reused} of {n_total} tasks done earlier, reused")
+    pending = [t for t in tasks if t.key not in done]
+    if not pending:
+        return
+    own = executor is None
+    ex = executor if executor is not None else ProcessPoolExecutor(
+        max_workers=max(1, min(len(pending), os.cpu_count() or 1)))
+    n_slots = slots or getattr(ex, "_max_workers", None) or getattr(ex, "ahs_slots", None) or len(pending)
+    running: dict[Future, tuple[Task, float]] = {}
+    error: BaseException | None = None
+    try:
+        while pending or running:
+            if error is None:
+                for t in [t for t in pending if all(a in done for a in t.after)]:
+                    if len(running) >= n_slots:
+                        break
+                    running[ex.submit(t.fn, **t.kwargs)] = (t, time.perf_counter())
+                    pending.remove(t)
+            if not running:
+                if error is None and pending:
+                    raise RuntimeError("task dependencies cannot be met: " + ", ".join(t.key for t in pending))
+                break
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in finished:
+                t, t0 = running.pop(fut)
+                exc = fut.exception()
+                if exc is not None:
+                    _log(f"{t.key}: failed ({exc})")
+                    error = error or exc
+                    continue
                 done.add(t.key)
-                _log(f"{t.key}: finished in {time.perf_counter() - t0:.0f} s")
-            pending = [t for t in pending if t.key not in done]
+                _log(f"[{len(done)}/{n_total}] {t.key}: finished in {time.perf_counter() - t0:.0f} s")
     finally:
         if own:
-            ex.shutdown()
+            ex.shutdown(wait=True, cancel_futures=True)
+    if error is not None:
+        raise error
 
 
-def _simulate_task(s: Any, seed: int, hand: str, seq: Path) -> Task:
-    """The task that writes the simulated sequence ``seq`` of one subject and hand."""
-    return Task(f"simulate s{seed}_{hand}", task_simulate, {
-        "out": str(seq),
-        "spec": {"subject_seed": seed, "motion_seed": s.motion_seed, "frames": s.frames,
-                 "sensor": s.sensor, "hand": hand, "noise": s.noise, "background": s.background},
-    }, seq)
-
-
-def convergence_tasks(cfg: ExperimentConfig, root: Path) -> list[Task]:
-    """Simulate each sequence once; fit it with every method (same initialisation)."""
-    tasks = []
+# -- the tasks of a study ------------------------------------------------------------------
+def study_sequences(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[SequenceSpec]:
+    """The study's sequences: the real ``sequences`` or the simulated grid."""
+    if cfg.sequences:
+        return [SequenceSpec(Path(s).name, (config_dir / s).resolve()) for s in cfg.sequences]
     s = cfg.simulate
+    out = []
     for seed in s.subject_seeds:
         for hand in s.hands:
-            sid = f"s{seed}_{hand}"
-            seq = root / "sequences" / sid
-            tasks.append(_simulate_task(s, seed, hand, seq))
-            for m in cfg.methods:
-                out = root / "fits" / f"{sid}_{m}"
-                overrides = [f'correspondence.method="{m}"']
-                tasks.append(Task(f"fit {sid} {m}", task_fit, {
-                    "seq": str(seq), "out": str(out), "fit": cfg.fit, "overrides": overrides,
-                }, out, after=(f"simulate {sid}",)))
-    return tasks
+            for noise in s.noises or (s.noise,):
+                for frames in s.frame_counts or (s.frames,):
+                    sid = f"s{seed}_{hand}" + (f"_{noise}" if s.noises else "") + \
+                        (f"_f{frames}" if s.frame_counts else "")
+                    out.append(SequenceSpec(sid, root / "sequences" / sid, seed, hand, noise, frames))
+    return out
 
 
-def summarise_convergence(cfg: ExperimentConfig, root: Path) -> dict[str, Any]:
-    """Energy per iteration and per second of each method, from the fits' result.json."""
-    from ahs.study.figures import convergence_figure
-
-    curves: dict[str, list[dict[str, Any]]] = {}
-    rows = []
-    for fit_dir in sorted((root / "fits").iterdir()):
-        res = json.loads((fit_dir / "result.json").read_text())
-        method = res["config"]["correspondence"]["method"]
-        hist = [h for h in res.get("history", []) if "energy" in h]
-        curves.setdefault(method, []).append({"run": fit_dir.name, "history": hist})
-        rows.append({"run": fit_dir.name, "method": method, "iterations": len(hist),
-                     "final_energy": hist[-1]["energy"] if hist else None,
-                     "E_d2m_mm": res["metrics"]["E_d2m_mm"], "E_m2d_px": res["metrics"]["E_m2d_px"],
-                     "fit_s": res["timings"].get("fit_s")})
-    fig = convergence_figure(curves, root / "convergence.png")
-    summary = {"experiment": cfg.name, "version": __version__, "runs": rows, "figure": fig.name}
-    write_json(root / "summary.json", summary)
-    return summary
+def fit_name(cfg: ExperimentConfig, sid: str, variant: str | None, method: str) -> str:
+    """``<seq>[_<variant>][_<method>]``: suffixes only where the study has several."""
+    return sid + (f"_{variant}" if variant else "") + (f"_{method}" if len(cfg.methods) > 1 else "")
 
 
-def calibration_tasks(cfg: ExperimentConfig, root: Path) -> list[Task]:
-    """Per subject: simulate, fit (``methods[0]``), sample the shape posterior."""
+def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[Task]:
+    """Per sequence: simulate it (if simulated); fit it with every variant and method
+    ("both" refines the "correspondence" fit when the study has both); sample the
+    posterior of the fits of :attr:`ExperimentConfig.sampled_methods`."""
     tasks = []
     s = cfg.simulate
-    method = cfg.methods[0] if cfg.methods else "both"
     sample = dict(cfg.sample)
-    sample.setdefault("sampler", {})
-    sample["sampler"] = {**sample["sampler"], "progress": False}
-    for seed in s.subject_seeds:
-        for hand in s.hands:
-            sid = f"s{seed}_{hand}"
-            seq = root / "sequences" / sid
-            fit = root / "fits" / sid
-            tasks.append(_simulate_task(s, seed, hand, seq))
-            tasks.append(Task(f"fit {sid}", task_fit, {"seq": str(seq), "out": str(fit), "fit": cfg.fit,
-                                                      "overrides": [], "method": method},
-                              fit, after=(f"simulate {sid}",)))
-            tasks.append(Task(f"sample {sid}", task_sample, {"fit": str(fit), "sample": sample},
-                              fit / "posterior" / "summary.json", after=(f"fit {sid}",)))
+    sample["sampler"] = {**sample.get("sampler", {}), "progress": False}
+    for seq in study_sequences(cfg, root, config_dir):
+        after: tuple[str, ...] = ()
+        if seq.subject is not None:
+            spec = {"subject_seed": seq.subject, "motion_seed": s.motion_seed, "frames": seq.frames,
+                    "sensor": s.sensor, "hand": seq.hand, "noise": seq.noise, "background": s.background}
+            tasks.append(Task(f"simulate {seq.sid}", task_simulate, {"out": str(seq.path), "spec": spec}, seq.path))
+            after = (f"simulate {seq.sid}",)
+        for variant in sorted(cfg.variants) or [None]:
+            settings = fit_settings(cfg, variant)
+            for m in cfg.methods:
+                name = fit_name(cfg, seq.sid, variant, m)
+                out = root / "fits" / name
+                if cfg.kind == "convergence":
+                    kw = {"method": "correspondence", "overrides": [f'correspondence.method="{m}"']}
+                    dep = after
+                elif m == "both" and "correspondence" in cfg.methods:
+                    corr = fit_name(cfg, seq.sid, variant, "correspondence")
+                    kw = {"method": "both", "overrides": [], "start": str(root / "fits" / corr)}
+                    dep = after + (f"fit {corr}",)
+                else:
+                    kw = {"method": m, "overrides": []}
+                    dep = after
+                tasks.append(Task(f"fit {name}", task_fit,
+                                  {"seq": str(seq.path), "out": str(out), "fit": settings, **kw}, out, after=dep))
+                if m in cfg.sampled_methods:
+                    tasks.append(Task(f"sample {name}", task_sample, {"fit": str(out), "sample": sample},
+                                      out / "posterior" / "summary.json", after=(f"fit {name}",)))
     return tasks
 
 
-def summarise_calibration(cfg: ExperimentConfig, root: Path) -> dict[str, Any]:
-    """Coverage of the true derived quantities by the posterior's central intervals
-    (MCMC and Laplace), per quantity and pooled, and a calibration curve."""
-    from ahs.study.figures import calibration_figure
-
-    levels = np.round(np.arange(0.1, 1.0, 0.1), 2)
-    per: dict[str, dict[str, list[float]]] = {}
-    runs = []
-    for fit_dir in sorted((root / "fits").iterdir()):
-        sfile = fit_dir / "posterior" / "summary.json"
-        if not sfile.is_file():
-            continue
-        doc = json.loads(sfile.read_text())
-        row = {"run": fit_dir.name, "tau_max": doc.get("tau_max"), "long_enough": doc.get("long_enough"),
-               "quantities": {}}
-        for name, q in doc["quantities"].items():
-            if "truth" not in q:
-                continue
-            for tag in ("mcmc", "laplace"):
-                st = q[tag]
-                # Gaussian level of the truth under each summary (mean, sd): z-score.
-                per.setdefault(tag, {}).setdefault(name, []).append((q["truth"] - st["mean"]) / max(st["sd"], 1e-12))
-            row["quantities"][name] = {"truth": q["truth"], "mcmc": q["mcmc"], "laplace": q["laplace"]}
-        runs.append(row)
-    from scipy.stats import norm
-
-    coverage: dict[str, Any] = {}
-    for tag, qs in per.items():
-        allz = np.concatenate([np.asarray(v) for v in qs.values()]) if qs else np.zeros(0)
-        curve = [float(np.mean(np.abs(allz) <= norm.ppf(0.5 + lv / 2))) for lv in levels] if len(allz) else []
-        coverage[tag] = {
-            "n": int(len(allz)),
-            "in50": float(np.mean(np.abs(allz) <= norm.ppf(0.75))) if len(allz) else None,
-            "in90": float(np.mean(np.abs(allz) <= norm.ppf(0.95))) if len(allz) else None,
-            "curve": {"levels": levels.tolist(), "coverage": curve},
-            "per_quantity_in90": {k: float(np.mean(np.abs(np.asarray(v)) <= norm.ppf(0.95))) for k, v in qs.items()},
-            "median_abs_z": float(np.median(np.abs(allz))) if len(allz) else None,
-            # How much wider (sd factor) the posterior would have to be for 90 % coverage;
-            # a tempered likelihood with T = 1 / factor^2 would give about that.
-            "sd_factor_for_90": float(np.quantile(np.abs(allz), 0.9) / norm.ppf(0.95)) if len(allz) else None,
-            "mean_z": float(np.mean(allz)) if len(allz) else None,
-        }
-    # Interval coverage as the samplers reported it (empirical quantiles, not Gaussian).
-    emp = {}
-    for tag in ("mcmc", "laplace"):
-        flags50 = [r["quantities"][k][tag]["in50"] for r in runs for k in r["quantities"]]
-        flags90 = [r["quantities"][k][tag]["in90"] for r in runs for k in r["quantities"]]
-        emp[tag] = {"in50": float(np.mean(flags50)) if flags50 else None,
-                    "in90": float(np.mean(flags90)) if flags90 else None}
-    fig = calibration_figure(coverage, root / "calibration.png")
-    summary = {"experiment": cfg.name, "version": __version__, "subjects": len(runs),
-               "coverage_gaussian": coverage, "coverage_quantile": emp, "runs": runs, "figure": fig.name}
-    write_json(root / "summary.json", summary)
-    return summary
+# -- running a study ---------------------------------------------------------------------------
+#: Config keys whose change makes earlier task outputs stale.
+_TASK_KEYS = ("kind", "methods", "simulate", "sequences", "variants", "fit", "sample", "sample_methods")
 
 
-KIND_TASKS = {"convergence": (convergence_tasks, summarise_convergence),
-              "calibration": (calibration_tasks, summarise_calibration)}
+def _stale_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """Keys (dotted) of ``old`` whose values differ in ``new``; keys ``old`` lacks
+    (added to the schema since) count as unchanged."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k, v in old.items():
+            out += _stale_keys(v, new.get(k), f"{prefix}{k}.")
+        return out
+    return [] if old == new else [prefix.rstrip(".")]
+
+
+def _check_outputs_match(root: Path, resolved: dict[str, Any]) -> None:
+    f = root / "config.json"
+    if not f.is_file():
+        return
+    try:
+        old = json.loads(f.read_text()).get("config", {})
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        raise InputError("unreadable config.json; remove the folder or run with --force", f) from None
+    stale = [k for key in _TASK_KEYS if key in old for k in _stale_keys(old[key], resolved.get(key), key + ".")]
+    if stale:
+        raise InputError(f"these outputs were made with another config ({', '.join(stale[:4])} differ); "
+                         "run with --force to redo them or use another --outputs", f)
 
 
 def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = (), force: bool = False,
                    smoke: bool = False, outputs: str | Path = "outputs",
-                   executor: Executor | None = None) -> dict[str, Any]:
-    """Run (or resume) the experiment in ``path``; returns its summary."""
+                   executor: Executor | None = None, scheduler: str | None = None,
+                   report: bool | None = None) -> dict[str, Any]:
+    """Run (or resume) the experiment in ``path``; returns its summary.
+
+    Args:
+        path: an ``experiments/*.toml`` file.
+        overrides: ``--set key=value`` strings.
+        force: redo finished tasks.
+        smoke: the config's ``[smoke]`` size; outputs go to ``<name>_smoke``.
+        outputs: the outputs root.
+        executor: run the tasks here (tests); else :func:`make_executor` (``scheduler``).
+        scheduler: address of a Dask distributed scheduler; None: local processes.
+        report: build the report (default: the config's ``report``).
+    """
     cfg = load_experiment(path, overrides, smoke=smoke)
     root = Path(outputs) / (cfg.name + ("_smoke" if smoke else ""))
+    resolved = to_dict(cfg)
+    if not force:
+        _check_outputs_match(root, resolved)
     root.mkdir(parents=True, exist_ok=True)
-    write_json(root / "config.json", {"config": to_dict(cfg), "source": str(path), "smoke": smoke,
-                                      "versions": _versions()})
-    make_tasks, summarise = KIND_TASKS[cfg.kind]
-    tasks = make_tasks(cfg, root)
+    write_json(root / "config.json", {"config": resolved, "source": str(path), "smoke": smoke,
+                                      "overrides": list(overrides), "versions": _versions()})
+    config_dir = Path(path).resolve().parent
+    tasks = study_tasks(cfg, root, config_dir)
     _log(f"{cfg.name}: {len(tasks)} tasks -> {root}")
-    run_tasks(tasks, executor, force)
-    summary = summarise(cfg, root)
+    close = None
+    if executor is None and any(force or not t.out.exists() for t in tasks):
+        executor, close = make_executor(scheduler, len(tasks))
+    try:
+        run_tasks(tasks, executor, force)
+    finally:
+        if close is not None:
+            close()
+    from ahs.study.summary import SUMMARIES
+
+    summary = SUMMARIES[cfg.kind](cfg, root, study_sequences(cfg, root, config_dir))
     _log(f"{cfg.name}: summary in {root / 'summary.json'}")
+    if cfg.report if report is None else report:
+        from ahs.report.build import build_report
+
+        index = build_report([root], root / "report")
+        summary = {**summary, "report": str(index)}
+        _log(f"{cfg.name}: report in {index}")
     return summary
 
 
 def _versions() -> dict[str, Any]:
     from ahs.fit.result import software_versions
 
-    return software_versions()
+    return {**software_versions(), "ahs_commit": _git_commit()}
+
+
+def _git_commit() -> str | None:
+    """The checkout's commit (None outside a git checkout): which code made the outputs."""
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                           capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return r.stdout.strip() or None if r.returncode == 0 else None

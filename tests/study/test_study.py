@@ -11,6 +11,7 @@ from ahs.errors import InputError
 from ahs.io.atomic import atomic_dir
 from ahs.study.config import load_experiment
 from ahs.study.runner import Task, run_tasks
+from tests.conftest import real_data_dir
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED = sorted((REPO / "experiments").glob("*.toml"))
@@ -23,6 +24,10 @@ def test_there_are_shipped_experiments():
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
 @pytest.mark.parametrize("smoke", [False, True])
 def test_every_shipped_config_loads(path, smoke):
+    if "sequences" in path.read_text() and real_data_dir() is None:
+        with pytest.raises(InputError, match="no sequence folder"):
+            load_experiment(path, smoke=smoke)
+        pytest.skip("the real frames (../shared/data/real) are not beside this checkout")
     cfg = load_experiment(path, smoke=smoke)
     assert cfg.name == path.stem
     if smoke:
@@ -32,11 +37,12 @@ def test_every_shipped_config_loads(path, smoke):
 
 def test_parent_inheritance_and_overrides(tmp_path):
     (tmp_path / "base.toml").write_text(
-        'name = "base"\nkind = "convergence"\niterations = 7\n[simulate]\nframes = 9\nsensor = "kinect_v1"\n')
+        'name = "base"\nkind = "convergence"\nmethods = ["lifted"]\n[simulate]\nframes = 9\nsensor = "kinect_v1"\n')
     (tmp_path / "child.toml").write_text(
         'parent = "base.toml"\nname = "child"\n[simulate]\nframes = 4\n')
-    cfg = load_experiment(tmp_path / "child.toml", ["iterations=3"])
-    assert (cfg.name, cfg.iterations, cfg.simulate.frames, cfg.simulate.sensor) == ("child", 3, 4, "kinect_v1")
+    cfg = load_experiment(tmp_path / "child.toml", ['methods=["lifted", "icp"]'])
+    assert (cfg.name, cfg.methods, cfg.simulate.frames, cfg.simulate.sensor) == (
+        "child", ("lifted", "icp"), 4, "kinect_v1")
     assert cfg.parent == "base.toml"
 
 
@@ -46,6 +52,13 @@ def test_parent_inheritance_and_overrides(tmp_path):
     ('name = "x"\nkind = "convergence"\n[simulate]\nframes = "many"', "simulate.frames"),
     ('name = "x"\nkind = "convergence"\n[fit]\nsolver = 1', "unknown key fit.solver"),
     ('name = "x"\nkind = "convergence"\nparent = "x.toml"', "loops back"),
+    ('name = "x"\nkind = "comparison"\nmethods = ["lifted"]', "methods must be among correspondence"),
+    ('name = "x"\nkind = "comparison"\nsample_methods = ["both"]', "not among the methods"),
+    ('name = "x"\nkind = "comparison"\n[variants.a]\nmodel = { surface = "nurbs" }', "surface must be one of"),
+    ('name = "x"\nkind = "comparison"\n[variants.a]\nfitt = 1', "unknown key variants.a.fitt"),
+    ('name = "x"\nkind = "comparison"\n[sample]\nsampler = { walkerz = 3 }', "sample.sampler.walkerz"),
+    ('name = "x"\nkind = "comparison"\nsequences = ["nowhere"]', "no sequence folder nowhere"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nframe_counts = [0]', "frame_counts must be >= 1"),
 ])
 def test_bad_experiment_files_name_file_and_key(tmp_path, text, needle):
     p = tmp_path / "x.toml"
@@ -86,24 +99,3 @@ def test_runner_reuses_finished_tasks_and_honours_dependencies(tmp_path):
     with ThreadPoolExecutor(2) as ex:
         run_tasks(make(), ex, force=True)
     assert calls == ["A", "B", "B", "A", "B"]
-
-
-def test_calibration_study_smoke_runs_end_to_end(tmp_path):
-    """The shipped uncertainty study at its smoke size: simulate, fit both ways, sample,
-    and a summary with coverage numbers and the calibration figure."""
-    from ahs.study.runner import run_experiment
-
-    cfg = REPO / "experiments" / "uncertainty_study.toml"
-    summary = run_experiment(cfg, smoke=True, outputs=tmp_path)
-    root = tmp_path / "uncertainty_study_smoke"
-    assert summary["subjects"] == 1 and (root / "calibration.png").is_file()
-    cov = summary["coverage_gaussian"]
-    assert set(cov) == {"mcmc", "laplace"}
-    for tag in ("mcmc", "laplace"):
-        assert cov[tag]["n"] == 6 and 0.0 <= cov[tag]["in90"] <= 1.0
-        assert len(cov[tag]["curve"]["coverage"]) == 9 and cov[tag]["sd_factor_for_90"] > 0
-    post = root / "fits" / "s101_left" / "posterior" / "summary.json"
-    assert post.is_file()
-    # A second run reuses every finished task.
-    again = run_experiment(cfg, smoke=True, outputs=tmp_path)
-    assert again["coverage_gaussian"] == summary["coverage_gaussian"]

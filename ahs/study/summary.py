@@ -1,0 +1,227 @@
+"""A study's summary, from its task outputs only: ``outputs/<name>/summary.json``.
+
+One function per study kind (:data:`SUMMARIES`), each reading the fits'
+``result.json`` and posteriors' ``summary.json`` that the runner's tasks wrote:
+
+* ``comparison``: one row per fit (sequence, conditions, variant, method, E_d2m,
+  E_m2d, errors against ground truth, time) and, per variant x method x condition,
+  the mean of each measure with its 95 % Student-t interval over subjects.
+* ``calibration``: coverage of the true digit and metacarpal lengths by the shape
+  posterior's central intervals (MCMC and Laplace), and a calibration curve.
+* ``convergence``: energy against LM iteration and time, per correspondence solver.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ahs import __version__
+from ahs.io.atomic import write_json
+from ahs.study.config import ExperimentConfig, fit_settings
+
+#: The measures of a fit the comparison tables show: key -> (label, unit, where in result.json).
+MEASURES: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "E_d2m_mm": ("E_d2m (data to model)", "mm", ("metrics", "E_d2m_mm")),
+    "E_m2d_px": ("E_m2d (model to data)", "px", ("metrics", "E_m2d_px")),
+    "surface_mean_mm": ("surface error, mean of both directions", "mm", ("metrics", "gt", "surface_mean_mm")),
+    "fit_to_true_p95_mm": ("surface error, fit to true, 95th pct.", "mm", ("metrics", "gt", "fit_to_true_p95_mm")),
+    "bone_length_mae_mm": ("bone-length error, mean absolute", "mm", ("metrics", "gt", "bone_length_mae_mm")),
+    "rest_mean_mm": ("rest-pose surface error (rigidly aligned)", "mm", ("metrics", "gt", "rest_mean_mm")),
+    "fit_s": ("fit time", "s", ("timings", "fit_s")),
+}
+
+
+def mean_ci(values: Iterable[float | None], level: float = 0.95) -> dict[str, Any]:
+    """Mean of ``values`` (None and NaN left out) with its Student-t interval.
+
+    Returns:
+        {"mean", "lo", "hi", "n"}; with one value lo = hi = mean; with none all None.
+    """
+    from scipy.stats import t
+
+    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    n = int(len(x))
+    if n == 0:
+        return {"mean": None, "lo": None, "hi": None, "n": 0}
+    m = float(x.mean())
+    if n == 1:
+        return {"mean": m, "lo": m, "hi": m, "n": 1}
+    h = float(t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / math.sqrt(n))
+    return {"mean": m, "lo": m - h, "hi": m + h, "n": n}
+
+
+def _get(doc: dict[str, Any], path: tuple[str, ...]) -> float | None:
+    for k in path:
+        if not isinstance(doc, dict) or k not in doc:
+            return None
+        doc = doc[k]
+    return float(doc) if isinstance(doc, (int, float)) and not isinstance(doc, bool) else None
+
+
+def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[str, Any]]:
+    """One row per finished fit of the study, with its sequence's conditions."""
+    from ahs.study.runner import fit_name
+
+    rows = []
+    for seq in seqs:
+        for variant in sorted(cfg.variants) or [None]:
+            for m in cfg.methods:
+                name = fit_name(cfg, seq.sid, variant, m)
+                rj = root / "fits" / name / "result.json"
+                if not rj.is_file():
+                    continue
+                doc = json.loads(rj.read_text())
+                row: dict[str, Any] = {
+                    "fit": name, "sequence": seq.sid, "subject": seq.subject, "hand": seq.hand,
+                    "noise": seq.noise, "frames": seq.frames if seq.frames is not None else len(doc.get("stems", [])),
+                    "variant": variant or "default", "method": m,
+                    "iterations": sum(1 for h in doc.get("history", []) if "energy" in h),
+                }
+                row.update({k: _get(doc, where) for k, (_, _, where) in MEASURES.items()})
+                post = root / "fits" / name / "posterior" / "summary.json"
+                if post.is_file():
+                    pd = json.loads(post.read_text())
+                    sds = [q["mcmc"]["sd"] for q in pd.get("quantities", {}).values()]
+                    row["posterior_sd_mm"] = float(np.median(sds)) if sds else None
+                    row["posterior_tau_max"] = pd.get("tau_max")
+                rows.append(row)
+    return rows
+
+
+def _groups(rows: list[dict[str, Any]], by: tuple[str, ...]) -> list[dict[str, Any]]:
+    keys: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        keys.setdefault(tuple(r[b] for b in by), []).append(r)
+    out = []
+    for k in sorted(keys, key=lambda k: tuple("" if v is None else str(v).zfill(6) for v in k)):
+        rs = keys[k]
+        g = dict(zip(by, k))
+        g["n"] = len(rs)
+        g["measures"] = {m: mean_ci(r[m] for r in rs) for m in MEASURES}
+        out.append(g)
+    return out
+
+
+def summarise_comparison(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:
+    """Accuracy and time per variant x method, overall and per condition."""
+    rows = fit_rows(cfg, root, seqs)
+    summary = {
+        "experiment": cfg.name, "kind": cfg.kind, "version": __version__, "runs": rows,
+        "measures": {k: {"label": lab, "unit": u} for k, (lab, u, _) in MEASURES.items()},
+        "by_method": _groups(rows, ("variant", "method")),
+        "by_condition": _groups(rows, ("variant", "method", "noise", "frames")),
+        "conditions": {"noise": sorted({r["noise"] for r in rows if r["noise"]}),
+                       "frames": sorted({r["frames"] for r in rows if r["frames"]})},
+        "variants": {v: fit_settings(cfg, v) for v in sorted(cfg.variants)},
+    }
+    write_json(root / "summary.json", summary)
+    return summary
+
+
+def summarise_convergence(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:
+    """Energy per iteration and per second of each correspondence solver."""
+    from ahs.study.figures import convergence_figure
+    from ahs.study.runner import fit_name
+
+    curves: dict[str, list[dict[str, Any]]] = {}
+    rows = []
+    for seq in seqs:
+        for m in cfg.methods:
+            name = fit_name(cfg, seq.sid, None, m)
+            rj = root / "fits" / name / "result.json"
+            if not rj.is_file():
+                continue
+            res = json.loads(rj.read_text())
+            hist = [h for h in res.get("history", []) if "energy" in h]
+            curves.setdefault(m, []).append({"run": name, "history": hist})
+            rows.append({"run": name, "method": m, "iterations": len(hist),
+                         "final_energy": hist[-1]["energy"] if hist else None,
+                         "E_d2m_mm": res["metrics"]["E_d2m_mm"], "E_m2d_px": res["metrics"]["E_m2d_px"],
+                         "fit_s": res["timings"].get("fit_s")})
+    fig = convergence_figure(curves, root / "convergence.png")
+    summary = {"experiment": cfg.name, "kind": cfg.kind, "version": __version__, "runs": rows,
+               "figure": fig.name}
+    write_json(root / "summary.json", summary)
+    return summary
+
+
+def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:
+    """Coverage of the true derived quantities by the posterior's central intervals
+    (MCMC and Laplace), per quantity and pooled, and a calibration curve."""
+    from scipy.stats import norm
+
+    from ahs.study.figures import calibration_figure
+    from ahs.study.runner import fit_name
+
+    levels = np.round(np.arange(0.1, 1.0, 0.1), 2)
+    per: dict[str, dict[str, list[float]]] = {}
+    runs = []
+    for seq in seqs:
+        for m in cfg.sampled_methods:
+            name = fit_name(cfg, seq.sid, None, m)
+            sfile = root / "fits" / name / "posterior" / "summary.json"
+            if not sfile.is_file():
+                continue
+            doc = json.loads(sfile.read_text())
+            row = {"run": name, "tau_max": doc.get("tau_max"), "long_enough": doc.get("long_enough"),
+                   "quantities": {}}
+            for qname, q in doc["quantities"].items():
+                if "truth" not in q:
+                    continue
+                for tag in ("mcmc", "laplace"):
+                    st = q[tag]
+                    # Gaussian level of the truth under each summary (mean, sd): z-score.
+                    per.setdefault(tag, {}).setdefault(qname, []).append(
+                        (q["truth"] - st["mean"]) / max(st["sd"], 1e-12))
+                row["quantities"][qname] = {"truth": q["truth"], "mcmc": q["mcmc"], "laplace": q["laplace"]}
+            runs.append(row)
+    coverage: dict[str, Any] = {}
+    for tag, qs in per.items():
+        allz = np.concatenate([np.asarray(v) for v in qs.values()]) if qs else np.zeros(0)
+        if not len(allz):
+            continue
+        coverage[tag] = {
+            "n": int(len(allz)),
+            "in50": float(np.mean(np.abs(allz) <= norm.ppf(0.75))),
+            "in90": float(np.mean(np.abs(allz) <= norm.ppf(0.95))),
+            "curve": {"levels": levels.tolist(),
+                      "coverage": [float(np.mean(np.abs(allz) <= norm.ppf(0.5 + lv / 2))) for lv in levels]},
+            "per_quantity_in90": {k: float(np.mean(np.abs(np.asarray(v)) <= norm.ppf(0.95))) for k, v in qs.items()},
+            "median_abs_z": float(np.median(np.abs(allz))),
+            # How much wider (sd factor) the posterior would have to be for 90 % coverage;
+            # a tempered likelihood with T = 1 / factor^2 would give about that.
+            "sd_factor_for_90": float(np.quantile(np.abs(allz), 0.9) / norm.ppf(0.95)),
+            "mean_z": float(np.mean(allz)),
+        }
+    # Interval coverage as the samplers reported it (empirical quantiles, not Gaussian).
+    emp = {}
+    for tag in ("mcmc", "laplace"):
+        flags50 = [r["quantities"][k][tag]["in50"] for r in runs for k in r["quantities"]]
+        flags90 = [r["quantities"][k][tag]["in90"] for r in runs for k in r["quantities"]]
+        emp[tag] = {"in50": float(np.mean(flags50)) if flags50 else None,
+                    "in90": float(np.mean(flags90)) if flags90 else None}
+    # Where the truth lies: the fitted lengths' error against the posterior's width.
+    err = [q["mcmc"]["mean"] - q["truth"] for r in runs for q in r["quantities"].values()]
+    sd = [q["mcmc"]["sd"] for r in runs for q in r["quantities"].values()]
+    bias = {"mean_error_mm": mean_ci(err), "mean_abs_error_mm": float(np.mean(np.abs(err))) if err else None,
+            "error_sd_mm": float(np.std(err, ddof=1)) if len(err) > 1 else None,
+            "median_posterior_sd_mm": float(np.median(sd)) if sd else None}
+    fig = calibration_figure(coverage, root / "calibration.png")
+    summary = {"experiment": cfg.name, "kind": cfg.kind, "version": __version__, "subjects": len(runs),
+               "coverage_gaussian": coverage, "coverage_quantile": emp, "bias": bias, "runs": runs,
+               "fits": fit_rows(cfg, root, seqs), "figure": fig.name}
+    write_json(root / "summary.json", summary)
+    return summary
+
+
+SUMMARIES: dict[str, Callable[[ExperimentConfig, Path, list[Any]], dict[str, Any]]] = {
+    "comparison": summarise_comparison,
+    "calibration": summarise_calibration,
+    "convergence": summarise_convergence,
+}

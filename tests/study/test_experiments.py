@@ -1,0 +1,184 @@
+"""Every shipped experiment at its smoke size, end to end (simulate, fit, sample,
+summary, report); the same study through a Dask LocalCluster; resuming."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from ahs.study.config import load_experiment
+from ahs.study.runner import run_experiment, study_tasks
+from tests.conftest import real_data_dir
+
+REPO = Path(__file__).resolve().parents[2]
+SHIPPED = sorted((REPO / "experiments").glob("*.toml"))
+EXPECTED = {"quickstart", "fit_comparison", "uncertainty_study", "ablations", "real_sr305", "convergence"}
+
+
+def _needs_real(path: Path) -> bool:
+    return "sequences" in path.read_text()
+
+
+def _ids(p: Path) -> str:
+    return p.stem
+
+
+def test_the_issue_s_experiments_are_shipped():
+    assert EXPECTED <= {p.stem for p in SHIPPED}
+
+
+@pytest.fixture(scope="module")
+def smoke_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("smoke")
+
+
+_RUNS: dict[str, dict] = {}
+
+
+def _smoke(path: Path, root: Path) -> dict:
+    if path.stem not in _RUNS:
+        if _needs_real(path) and real_data_dir() is None:
+            pytest.skip("the real frames (../shared/data/real) are not beside this checkout")
+        _RUNS[path.stem] = run_experiment(path, smoke=True, outputs=root)
+    return _RUNS[path.stem]
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=_ids)
+def test_every_shipped_experiment_runs_at_its_smoke_size(path, smoke_root):
+    cfg = load_experiment(path, smoke=True) if not (_needs_real(path) and real_data_dir() is None) else None
+    summary = _smoke(path, smoke_root)
+    root = smoke_root / f"{path.stem}_smoke"
+    assert (root / "config.json").is_file() and (root / "summary.json").is_file()
+    cfg_doc = json.loads((root / "config.json").read_text())
+    assert cfg_doc["config"]["name"] == path.stem and cfg_doc["versions"]["ahs"]
+    assert summary["runs"], "the smoke study summarised no run"
+    if cfg.kind == "comparison":
+        # Every fit of every method and variant is in the summary, with finite metrics.
+        n_fits = sum(1 for t in study_tasks(cfg, root, path.parent) if t.key.startswith("fit "))
+        assert len(summary["runs"]) == n_fits
+        for r in summary["runs"]:
+            assert math.isfinite(r["E_d2m_mm"]) and r["E_d2m_mm"] < 30, r
+            assert r["fit_s"] > 0
+        methods = {g["method"] for g in summary["by_method"]}
+        assert methods == set(cfg.methods)
+    index = Path(summary["report"])
+    assert index == root / "report" / "index.html" and index.stat().st_size > 10_000
+
+
+def test_quickstart_samples_and_refines(smoke_root):
+    summary = _smoke(REPO / "experiments" / "quickstart.toml", smoke_root)
+    root = smoke_root / "quickstart_smoke"
+    both = root / "fits" / "s3_left_both"
+    res = json.loads((both / "result.json").read_text())
+    # "both" refined the study's correspondence fit instead of repeating it.
+    assert res["extra"]["init"]["start"].endswith("s3_left_correspondence")
+    corr = json.loads((root / "fits" / "s3_left_correspondence" / "result.json").read_text())
+    assert res["metrics"]["stages"]["correspondence"]["metrics"]["E_d2m_mm"] == corr["metrics"]["E_d2m_mm"]
+    assert (both / "posterior" / "summary.json").is_file()
+    assert [r for r in summary["runs"] if r["method"] == "both"][0]["posterior_sd_mm"] > 0
+
+
+def test_ablation_variants_fit_different_surfaces(smoke_root):
+    summary = _smoke(REPO / "experiments" / "ablations.toml", smoke_root)
+    root = smoke_root / "ablations_smoke"
+    variants = {r["variant"] for r in summary["runs"]}
+    assert variants == {"subdivision", "control_mesh", "no_arap", "control_mesh_no_arap"}
+    lin = json.loads((root / "fits" / "s301_left_control_mesh" / "result.json").read_text())
+    assert lin["config"]["model"]["surface"] == "linear"
+    noarap = json.loads((root / "fits" / "s301_left_no_arap" / "result.json").read_text())
+    assert noarap["config"]["correspondence"]["energy"]["lambda_core"] == 0.0
+    # The control mesh's rest surface is its own triangles: as many as the control mesh
+    # times the tessellation's level squared, like the Loop surface, but a different shape.
+    a = (root / "fits" / "s301_left_subdivision" / "rest.ply").read_bytes()
+    b = (root / "fits" / "s301_left_control_mesh" / "rest.ply").read_bytes()
+    assert a != b
+
+
+def test_calibration_smoke_reports_coverage(smoke_root):
+    summary = _smoke(REPO / "experiments" / "uncertainty_study.toml", smoke_root)
+    root = smoke_root / "uncertainty_study_smoke"
+    assert summary["subjects"] == 1 and (root / "calibration.png").is_file()
+    cov = summary["coverage_gaussian"]
+    assert set(cov) == {"mcmc", "laplace"}
+    for tag in ("mcmc", "laplace"):
+        assert cov[tag]["n"] == 6 and 0.0 <= cov[tag]["in90"] <= 1.0
+        assert len(cov[tag]["curve"]["coverage"]) == 9 and cov[tag]["sd_factor_for_90"] > 0
+    assert summary["bias"]["median_posterior_sd_mm"] > 0
+
+
+def test_a_rerun_reuses_every_task_and_gives_the_same_summary(smoke_root, capsys):
+    path = REPO / "experiments" / "fit_comparison.toml"
+    first = _smoke(path, smoke_root)
+    capsys.readouterr()
+    again = run_experiment(path, smoke=True, outputs=smoke_root, report=False)
+    err = capsys.readouterr().err
+    assert "tasks done earlier, reused" in err and "finished in" not in err
+    assert again["runs"] == first["runs"]
+
+
+def test_a_changed_config_does_not_reuse_stale_outputs(smoke_root):
+    from ahs.errors import InputError
+
+    path = REPO / "experiments" / "fit_comparison.toml"
+    _smoke(path, smoke_root)
+    with pytest.raises(InputError, match="another config.*fit.data.n_points"):
+        run_experiment(path, ["fit.data.n_points=160"], smoke=True, outputs=smoke_root, report=False)
+
+
+def test_the_same_study_through_a_dask_local_cluster_gives_the_same_results(smoke_root, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    path = REPO / "experiments" / "fit_comparison.toml"
+    local = _smoke(path, smoke_root)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        dask = run_experiment(path, smoke=True, outputs=tmp_path, scheduler=cluster.scheduler_address,
+                              report=False)
+    assert len(dask["runs"]) == len(local["runs"]) == 3
+    for a, b in zip(local["runs"], dask["runs"]):
+        assert (a["fit"], a["method"]) == (b["fit"], b["method"])
+        for k in ("E_d2m_mm", "E_m2d_px", "surface_mean_mm", "bone_length_mae_mm", "iterations"):
+            assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-12), (a["fit"], k)
+
+
+def test_the_quickstart_report_renders_in_headless_chromium(smoke_root):
+    from ahs.report.browser import check_html, find_chromium
+
+    if find_chromium() is None:
+        pytest.skip("no chromium (scripts/setup.sh installs Debian's package where it can)")
+    summary = _smoke(REPO / "experiments" / "quickstart.toml", smoke_root)
+    res = check_html(summary["report"])
+    assert res.ok, res
+    # Depth comparisons, mesh renders, convergence, the corner plot and the surface sd.
+    assert res.images_total >= 10 and res.images_loaded == res.images_total
+    assert res.links_total > 5 and not res.broken_links and not res.external_resources
+
+
+def test_ahs_report_on_bad_inputs_is_one_line_and_writes_nothing(tmp_path, capsys):
+    from ahs.cli import main
+
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "file.txt").write_text("x")
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "result.json").write_text("{not json")
+    for bad, needle in (("missing", "no such folder"), ("empty", "neither a study"),
+                        ("file.txt", "not a folder"), ("broken", "unreadable JSON")):
+        out = tmp_path / f"rep_{bad}"
+        assert main(["report", str(tmp_path / bad), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("ahs: error:") and needle in err[0], err
+        assert bad.split(".")[0] in err[0]
+        assert not out.exists()
+
+
+def test_a_report_combines_a_study_and_a_single_fit(smoke_root, tmp_path):
+    from ahs.report.build import build_report
+
+    _smoke(REPO / "experiments" / "fit_comparison.toml", smoke_root)
+    root = smoke_root / "fit_comparison_smoke"
+    index = build_report([root, root / "fits" / "s201_left_sensor_f3_render"], tmp_path / "r", title="two inputs")
+    html = index.read_text()
+    assert "Study fit_comparison" in html and "Fit s201_left_sensor_f3_render" in html
+    assert html.count("<figure") >= 8 and "Configurations and versions" in html
