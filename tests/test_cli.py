@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import igl
 import numpy as np
@@ -12,6 +13,8 @@ import pytest
 
 from ahs.cli import main
 from ahs.io.ply import read_ply
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("hand", ["left", "right"])
@@ -80,3 +83,26 @@ def test_output_path_that_is_a_file(tmp_path):
     p = subprocess.run([sys.executable, "-m", "ahs.cli", "model", "export", "--out", str(f)],
                        capture_output=True, text=True)
     assert p.returncode == 2 and str(f) in p.stderr and f.read_text() == "x"
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["model", "export", "--out", "{tmp}/o", "--hand", "middle"], "unknown handedness"),
+    (["simulate", "--out", "{tmp}/s", "--sensor", "nosuch"], "unknown sensor"),
+    (["simulate", "--out", "{tmp}/s", "--frames", "0"], "frames must be between"),
+    (["run", "{tmp}/nowhere.toml"], "no such experiment file"),
+    (["run", "{repo}/experiments/quickstart.toml", "--smoke", "--outputs", "{tmp}/afile"], "--outputs"),
+    (["run", "{repo}/experiments/quickstart.toml", "--smoke", "--outputs", "{tmp}/o", "--set", "fit.data.n_pointz=3"],
+     "--set: unknown key fit.data.n_pointz"),
+    (["report", "{tmp}/afile", "--out", "{tmp}/r"], "not a folder"),
+    (["sample", "{tmp}/nowhere"], "not a fit folder"),
+    (["segment", "{tmp}/afile", "--out", "{tmp}/m"], "is a file"),
+])
+def test_bad_command_lines_give_one_line_and_exit_2(tmp_path, capsys, argv, needle):
+    from ahs.cli import main
+
+    (tmp_path / "afile").write_text("x")
+    args = [a.format(tmp=tmp_path, repo=REPO) for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ahs: error:") and needle in err[0], err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists() and not (tmp_path / "s").exists()

@@ -115,6 +115,8 @@ def run_fit(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError("output path exists and is not a folder", out)
+    if start is not None and not (Path(start) / "result.json").is_file():
+        raise InputError("--start: not a fit folder (no result.json)", start)
     t0 = time.perf_counter()
     # Everything about the input is checked before the first progress line, so bad
     # input gives one line only; skipped frames are announced by the readers' warnings.

@@ -326,6 +326,8 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
         report: build the report (default: the config's ``report``).
     """
     cfg = load_experiment(path, overrides, smoke=smoke)
+    if Path(outputs).exists() and not Path(outputs).is_dir():
+        raise InputError("--outputs: exists and is not a folder", outputs)
     root = Path(outputs) / (cfg.name + ("_smoke" if smoke else ""))
     resolved = to_dict(cfg)
     if not force:
