@@ -220,8 +220,6 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from ahs.study.runner import run_experiment
-
     config = Path(__file__).resolve().parents[1] / "experiments" / "quickstart.toml"
     if not config.is_file():
         raise InputError("the quickstart config is not there (ahs demo runs from a checkout of ahs)", config)

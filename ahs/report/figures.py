@@ -32,7 +32,7 @@ __all__ = [
     "OKABE_ITO", "MARKERS", "DIVERGING_L_END", "DIVERGING_L_MID",
     "diverging_colormap", "srgb_to_lab", "residual_stats", "depth_comparison_figure",
     "sequential_colours",
-    "convergence_figure", "accuracy_figure", "bar_figure", "confidence_interval",
+    "convergence_figure", "accuracy_figure", "bar_figure",
 ]
 
 #: Okabe-Ito colour-blind-safe palette (black last: it is used for references).
@@ -386,7 +386,7 @@ def accuracy_figure(groups: Mapping[str, Mapping[str, tuple[float, float, float]
     """Point estimates with error bars per category, one series per method.
 
     Typical use: accuracy against noise level or frame count, each point the mean
-    over subjects with its 95 % confidence interval (:func:`confidence_interval`).
+    over subjects with its 95 % confidence interval (:func:`ahs.study.summary.mean_ci`).
 
     Args:
         groups: method -> {category: (mean, lo, hi)}.  Categories are placed on the
@@ -492,29 +492,3 @@ def bar_figure(values: Mapping[str, float], ylabel: str, title: str,
 
 # ---------------------------------------------------------------------------------
 # Statistics
-
-
-def confidence_interval(values: npt.ArrayLike, level: float = 0.95) -> tuple[float, float, float]:
-    """Student-t confidence interval of the mean.
-
-    Args:
-        values: samples (any shape; flattened); NaNs are ignored.
-        level: coverage, in (0, 1).
-    Returns:
-        (mean, lo, hi) with lo/hi = mean -/+ t_{(1+level)/2, n-1} s / sqrt(n)
-        (s: sample standard deviation, ddof 1).  With one value lo = hi = mean
-        (no spread can be estimated; the point is still shown); with none, all NaN.
-    """
-    from scipy import stats
-
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level!r}")
-    x = np.asarray(values, dtype=np.float64).ravel()
-    x = x[~np.isnan(x)]
-    if x.size == 0:
-        return math.nan, math.nan, math.nan
-    mean = float(x.mean())
-    if x.size == 1:
-        return mean, mean, mean
-    half = float(stats.t.ppf(0.5 + level / 2.0, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
-    return mean, mean - half, mean + half

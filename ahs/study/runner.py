@@ -34,7 +34,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ahs import __version__
 from ahs.config import to_dict
 from ahs.errors import InputError
 from ahs.io.atomic import write_json

@@ -45,6 +45,8 @@ def mean_ci(values: Iterable[float | None], level: float = 0.95) -> dict[str, An
     """
     from scipy.stats import t
 
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
     x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
     n = int(len(x))
     if n == 0:

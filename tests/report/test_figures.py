@@ -10,9 +10,9 @@ import colour
 import numpy as np
 import pytest
 from PIL import Image
-from scipy import stats
 
 from ahs.report import figures as F
+from ahs.study.summary import mean_ci
 
 D65 = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
 
@@ -111,7 +111,7 @@ def test_curve_estimate_and_bar_figures_decode(rng):
     hist = {"lifted": list(100.0 * 0.5 ** np.arange(8)),
             "icp": [100.0, 80.0, 0.0, 60.0, float("nan"), 50.0]}  # 0 / NaN are skipped
     pngs = [F.convergence_figure(hist, ylabel="energy (mm\u00b2)")]
-    groups = {m: {f"{s} mm": F.confidence_interval(rng.normal(5 + s + k, 1.0, 6))
+    groups = {m: {f"{s} mm": _ci(rng.normal(5 + s + k, 1.0, 6))
                   for s in (0, 2, 5)} for k, m in enumerate(("lifted", "icp", "linear"))}
     groups["icp"].pop("5 mm")  # a method may miss a category
     pngs.append(F.accuracy_figure(groups, ylabel="joint error (mm)",
@@ -128,26 +128,6 @@ def test_curve_estimate_and_bar_figures_decode(rng):
         F.accuracy_figure({"m": {"a": (5.0, 6.0, 7.0)}}, ylabel="y", title="mean outside")
 
 
-def test_confidence_interval_known_case():
-    mean, lo, hi = F.confidence_interval([1, 2, 3, 4, 5])
-    # s = sqrt(2.5), se = s / sqrt(5) = 0.70711, t(0.975, 4) = 2.776445.
-    assert mean == 3.0
-    assert lo == pytest.approx(3.0 - 2.776445 * 0.7071068, abs=1e-5)
-    assert hi == pytest.approx(3.0 + 2.776445 * 0.7071068, abs=1e-5)
-    assert F.confidence_interval([1, 2, 3, 4, 5], level=0.5)[2] < hi
-
-
-def test_confidence_interval_edge_cases(rng):
-    x = rng.normal(10.0, 2.0, 12)
-    ref = stats.t.interval(0.9, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
-    got = F.confidence_interval(np.concatenate([x, [np.nan, np.nan]]), level=0.9)
-    np.testing.assert_allclose(got, (x.mean(), *ref), rtol=1e-12)
-    assert F.confidence_interval([4.0, np.nan]) == (4.0, 4.0, 4.0)
-    assert all(math.isnan(v) for v in F.confidence_interval([np.nan]))
-    with pytest.raises(ValueError):
-        F.confidence_interval([1.0, 2.0], level=1.0)
-
-
 def test_sequential_colours():
     v = np.array([2.0, 4.0, np.nan, 3.0])
     cols, lo, hi = F.sequential_colours(v)
@@ -159,3 +139,8 @@ def test_sequential_colours():
     cols2, lo2, hi2 = F.sequential_colours(v, limits=(0.0, 2.0))
     assert (lo2, hi2) == (0.0, 2.0)
     np.testing.assert_allclose(cols2[0], cols2[1])  # both at or above the top
+
+
+def _ci(x):
+    c = mean_ci(x)
+    return c["mean"], c["lo"], c["hi"]
