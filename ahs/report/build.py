@@ -166,9 +166,17 @@ def convergence(sec: Section, fits: dict[str, Path]) -> None:
             stage = "render-and-compare" if h.get("stage") == "render" else "correspondence"
             by_stage.setdefault(stage, {}).setdefault(label, []).append(float(h["energy"]))
     for stage, hist in by_stage.items():
+        # A fit that continued another (``both`` from the study's correspondence fit)
+        # carries that fit's history: show each curve once.
+        unique: dict[str, list[float]] = {}
+        for k, v in hist.items():
+            if v not in unique.values():
+                unique[k] = v
+        hist = unique
         unit = ("supplement weights, cm units" if stage == "correspondence"
                 else "render energy, weights of render_energy.py")
-        sec.figure(fg.convergence_figure(hist, xlabel="LM iteration", ylabel=f"energy ({unit})"),
+        sec.figure(fg.convergence_figure(hist, xlabel="LM iteration", ylabel=f"energy ({unit})",
+                                         first_iteration=1),
                    caption=(f"Convergence of the {stage} stage: total energy after each LM iteration "
                             f"(log scale; the stages' energies are not comparable with each other)."),
                    alt=f"{stage} convergence")
@@ -196,8 +204,9 @@ def posterior_section(sec: Section, fit_dir: Path) -> None:
                       "truth where the sequence is simulated).")
     if (pdir / "corner.png").is_file():
         sec.figure(pdir / "corner.png", caption=(
-            f"Corner plot of the seven shape parameters of {fit_dir.name} (log-factors about the fit; "
-            "marginals on the diagonal, pairwise 2-D histograms below)."), alt="corner plot")
+            f"Corner plot of the shape posterior of {fit_dir.name}: the derived lengths in mm (five digits, "
+            "mean metacarpal); marginal histograms on the diagonal (MCMC blue, Laplace red, the truth black "
+            "where simulated), pairwise samples below."), alt="corner plot")
     if (pdir / "surface_sd.ply").is_file():
         m = read_ply(pdir / "surface_sd.ply")
         sd = m.scalars.get("sd_mm")

@@ -371,6 +371,9 @@ def convergence_figure(histories: Mapping[str, Sequence[float]], xlabel: str = "
     else:
         ax.text(0.5, 0.5, "no positive finite energies", transform=ax.transAxes,
                 ha="center", va="center", color="0.4")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole numbers
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=11)
