@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -66,33 +66,38 @@ def _get(doc: dict[str, Any], path: tuple[str, ...]) -> float | None:
     return float(doc) if isinstance(doc, (int, float)) and not isinstance(doc, bool) else None
 
 
-def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[str, Any]]:
-    """One row per finished fit of the study, with its sequence's conditions."""
+def finished_fits(cfg: ExperimentConfig, root: Path, seqs: list[Any],
+                  methods: Iterable[str] | None = None) -> Iterator[tuple[Any, str | None, str, str, dict]]:
+    """(sequence, variant, method, fit name, result.json) of every finished fit, in task order."""
     from ahs.study.runner import fit_name
 
-    rows = []
     for seq in seqs:
         for variant in sorted(cfg.variants) or [None]:
-            for m in cfg.methods:
+            for m in cfg.methods if methods is None else methods:
                 name = fit_name(cfg, seq.sid, variant, m)
                 rj = root / "fits" / name / "result.json"
-                if not rj.is_file():
-                    continue
-                doc = json.loads(rj.read_text())
-                row: dict[str, Any] = {
-                    "fit": name, "sequence": seq.sid, "subject": seq.subject, "hand": seq.hand,
-                    "noise": seq.noise, "frames": seq.frames if seq.frames is not None else len(doc.get("stems", [])),
-                    "variant": variant or "default", "method": m,
-                    "iterations": sum(1 for h in doc.get("history", []) if "energy" in h),
-                }
-                row.update({k: _get(doc, where) for k, (_, _, where) in MEASURES.items()})
-                post = root / "fits" / name / "posterior" / "summary.json"
-                if post.is_file():
-                    pd = json.loads(post.read_text())
-                    sds = [q["mcmc"]["sd"] for q in pd.get("quantities", {}).values()]
-                    row["posterior_sd_mm"] = float(np.median(sds)) if sds else None
-                    row["posterior_tau_max"] = pd.get("tau_max")
-                rows.append(row)
+                if rj.is_file():
+                    yield seq, variant, m, name, json.loads(rj.read_text())
+
+
+def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[str, Any]]:
+    """One row per finished fit of the study, with its sequence's conditions."""
+    rows = []
+    for seq, variant, m, name, doc in finished_fits(cfg, root, seqs):
+        row: dict[str, Any] = {
+            "fit": name, "sequence": seq.sid, "subject": seq.subject, "hand": seq.hand,
+            "noise": seq.noise, "frames": seq.frames if seq.frames is not None else len(doc.get("stems", [])),
+            "variant": variant or "default", "method": m,
+            "iterations": sum(1 for h in doc.get("history", []) if "energy" in h),
+        }
+        row.update({k: _get(doc, where) for k, (_, _, where) in MEASURES.items()})
+        post = root / "fits" / name / "posterior" / "summary.json"
+        if post.is_file():
+            pd = json.loads(post.read_text())
+            sds = [q["mcmc"]["sd"] for q in pd.get("quantities", {}).values()]
+            row["posterior_sd_mm"] = float(np.median(sds)) if sds else None
+            row["posterior_tau_max"] = pd.get("tau_max")
+        rows.append(row)
     return rows
 
 
@@ -129,23 +134,16 @@ def summarise_comparison(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> 
 def summarise_convergence(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:
     """Energy per iteration and per second of each correspondence solver."""
     from ahs.study.figures import convergence_figure
-    from ahs.study.runner import fit_name
 
     curves: dict[str, list[dict[str, Any]]] = {}
     rows = []
-    for seq in seqs:
-        for m in cfg.methods:
-            name = fit_name(cfg, seq.sid, None, m)
-            rj = root / "fits" / name / "result.json"
-            if not rj.is_file():
-                continue
-            res = json.loads(rj.read_text())
-            hist = [h for h in res.get("history", []) if "energy" in h]
-            curves.setdefault(m, []).append({"run": name, "history": hist})
-            rows.append({"run": name, "method": m, "iterations": len(hist),
-                         "final_energy": hist[-1]["energy"] if hist else None,
-                         "E_d2m_mm": res["metrics"]["E_d2m_mm"], "E_m2d_px": res["metrics"]["E_m2d_px"],
-                         "fit_s": res["timings"].get("fit_s")})
+    for _, _, m, name, res in finished_fits(cfg, root, seqs):
+        hist = [h for h in res.get("history", []) if "energy" in h]
+        curves.setdefault(m, []).append({"run": name, "history": hist})
+        rows.append({"run": name, "method": m, "iterations": len(hist),
+                     "final_energy": hist[-1]["energy"] if hist else None,
+                     "E_d2m_mm": res["metrics"]["E_d2m_mm"], "E_m2d_px": res["metrics"]["E_m2d_px"],
+                     "fit_s": res["timings"].get("fit_s")})
     fig = convergence_figure(curves, root / "convergence.png")
     summary = {"experiment": cfg.name, "kind": cfg.kind, "version": __version__, "runs": rows,
                "figure": fig.name}
@@ -159,30 +157,27 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
     from scipy.stats import norm
 
     from ahs.study.figures import calibration_figure
-    from ahs.study.runner import fit_name
 
     levels = np.round(np.arange(0.1, 1.0, 0.1), 2)
     per: dict[str, dict[str, list[float]]] = {}
     runs = []
-    for seq in seqs:
-        for m in cfg.sampled_methods:
-            name = fit_name(cfg, seq.sid, None, m)
-            sfile = root / "fits" / name / "posterior" / "summary.json"
-            if not sfile.is_file():
+    for _, _, _, name, _ in finished_fits(cfg, root, seqs, cfg.sampled_methods):
+        sfile = root / "fits" / name / "posterior" / "summary.json"
+        if not sfile.is_file():
+            continue
+        doc = json.loads(sfile.read_text())
+        row = {"run": name, "tau_max": doc.get("tau_max"), "long_enough": doc.get("long_enough"),
+               "quantities": {}}
+        for qname, q in doc["quantities"].items():
+            if "truth" not in q:
                 continue
-            doc = json.loads(sfile.read_text())
-            row = {"run": name, "tau_max": doc.get("tau_max"), "long_enough": doc.get("long_enough"),
-                   "quantities": {}}
-            for qname, q in doc["quantities"].items():
-                if "truth" not in q:
-                    continue
-                for tag in ("mcmc", "laplace"):
-                    st = q[tag]
-                    # Gaussian level of the truth under each summary (mean, sd): z-score.
-                    per.setdefault(tag, {}).setdefault(qname, []).append(
-                        (q["truth"] - st["mean"]) / max(st["sd"], 1e-12))
-                row["quantities"][qname] = {"truth": q["truth"], "mcmc": q["mcmc"], "laplace": q["laplace"]}
-            runs.append(row)
+            for tag in ("mcmc", "laplace"):
+                st = q[tag]
+                # Gaussian level of the truth under each summary (mean, sd): z-score.
+                per.setdefault(tag, {}).setdefault(qname, []).append(
+                    (q["truth"] - st["mean"]) / max(st["sd"], 1e-12))
+            row["quantities"][qname] = {"truth": q["truth"], "mcmc": q["mcmc"], "laplace": q["laplace"]}
+        runs.append(row)
     coverage: dict[str, Any] = {}
     for tag, qs in per.items():
         allz = np.concatenate([np.asarray(v) for v in qs.values()]) if qs else np.zeros(0)
