@@ -398,16 +398,19 @@ def save_masks(seq: Sequence, masks: npt.ArrayLike, out_dir: str | Path) -> list
     if m.shape != seq.raw.shape:
         raise ValueError(f"masks {m.shape} do not match the sequence {seq.raw.shape}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
+    if out.exists() and not out.is_dir():
+        raise InputError("output path exists and is not a folder", out)
+    # Every image is made before the first is written, so a failure leaves the folder as
+    # it was; each file is then replaced atomically (the folder may hold other files).
+    images: list[tuple[Path, np.ndarray]] = []
     for i, stem in enumerate(seq.stems):
-        with atomic_path(out / f"{stem}_mask.png") as tmp:
-            Image.fromarray((m[i] * 255).astype(np.uint8)).save(tmp, format="PNG")
-        ov = overlay_image(seq.depth(i), m[i])
-        with atomic_path(out / f"{stem}_overlay.png") as tmp:
-            Image.fromarray(ov).save(tmp, format="PNG")
-        paths.append(out / f"{stem}_overlay.png")
-    return paths
+        images.append((out / f"{stem}_mask.png", (m[i] * 255).astype(np.uint8)))
+        images.append((out / f"{stem}_overlay.png", overlay_image(seq.depth(i), m[i])))
+    out.mkdir(parents=True, exist_ok=True)
+    for path, img in images:
+        with atomic_path(path) as tmp:
+            Image.fromarray(img).save(tmp, format="PNG")
+    return [p for p, _ in images[1::2]]
 
 
 def overlay_image(depth: npt.ArrayLike, mask: npt.ArrayLike) -> np.ndarray:
