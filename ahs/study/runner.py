@@ -85,6 +85,13 @@ def _log(msg: str) -> None:
 _PREPARED = False
 
 
+def _ignore_sigint() -> None:
+    """Worker processes leave Ctrl-C to the runner, which stops them (no tracebacks)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _prepare_worker() -> None:
     """One thread per task for Dr.Jit and BLAS: workers fill the cores themselves
     (FACTS.md), and single-threaded BLAS makes results identical across executors."""
@@ -138,8 +145,22 @@ def make_executor(scheduler: str | None, n_tasks: int) -> tuple[Executor, Callab
     address of a Dask distributed scheduler; its workers need ``ahs`` installed.
     """
     if scheduler is None:
-        ex = ProcessPoolExecutor(max_workers=max(1, min(n_tasks, os.cpu_count() or 1)))
-        return ex, lambda: ex.shutdown(wait=True, cancel_futures=True)
+        ex = ProcessPoolExecutor(max_workers=max(1, min(n_tasks, os.cpu_count() or 1)),
+                                 initializer=_ignore_sigint)
+
+        def close() -> None:
+            # Called when every task is done, or on Ctrl-C / an error: then the running
+            # tasks are stopped at once (their outputs are atomic, nothing half-written
+            # remains) instead of being waited for.
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(timeout=10)
+
+        return ex, close
     try:
         from distributed import Client
     except ImportError:  # pragma: no cover - dask is a dependency
@@ -183,9 +204,10 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
     pending = [t for t in tasks if t.key not in done]
     if not pending:
         return
-    own = executor is None
-    ex = executor if executor is not None else ProcessPoolExecutor(
-        max_workers=max(1, min(len(pending), os.cpu_count() or 1)))
+    close = None
+    if executor is None:
+        executor, close = make_executor(None, len(pending))
+    ex = executor
     n_slots = slots or getattr(ex, "_max_workers", None) or getattr(ex, "ahs_slots", None) or len(pending)
     running: dict[Future, tuple[Task, float]] = {}
     error: BaseException | None = None
@@ -212,8 +234,8 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
                 done.add(t.key)
                 _log(f"[{len(done)}/{n_total}] {t.key}: finished in {time.perf_counter() - t0:.0f} s")
     finally:
-        if own:
-            ex.shutdown(wait=True, cancel_futures=True)
+        if close is not None:
+            close()
     if error is not None:
         raise error
 

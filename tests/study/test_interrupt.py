@@ -100,3 +100,18 @@ def test_kill_9_during_a_study_and_its_sampling_then_resume(tmp_path):
     assert (root / "fits" / "s3_left_both" / "posterior" / "summary.json").is_file()
     # No temporaries of killed writers are left in the outputs.
     assert not [p for p in root.rglob(".*") if p.name.endswith((".tmp", ".old"))]
+
+
+def test_ctrl_c_stops_a_study_at_once_with_one_line(tmp_path):
+    cfg = _config(tmp_path)
+    corr = tmp_path / "interrupt" / "fits" / "s3_left_correspondence" / "result.json"
+    proc = _start(cfg, tmp_path)
+    _wait(corr.is_file, proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    t0 = time.monotonic()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert time.monotonic() - t0 < 20, "the running tasks were waited for"
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("ahs: interrupted")
+    assert corr.is_file()
