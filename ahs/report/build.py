@@ -428,12 +428,18 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
     rep = Report(title or ("ahs report: " + ", ".join(names)))
     provenance = []
     for p, k in zip(paths, kinds):
-        if k == "study":
-            provenance.append((p.name, study_section(rep, p)))
-        else:
-            fit_section(rep, p)
-            doc = _read_json(p / "result.json")
-            provenance.append((p.name, {"config": doc.get("config"), "versions": doc.get("versions")}))
+        # Outputs are ours, but may be edited or truncated by hand: a missing or
+        # mistyped field is a one-line error naming the file, not a traceback.
+        where = p / ("summary.json" if k == "study" else "result.json")
+        try:
+            if k == "study":
+                provenance.append((p.name, study_section(rep, p)))
+            else:
+                fit_section(rep, p)
+                doc = _read_json(p / "result.json")
+                provenance.append((p.name, {"config": doc.get("config"), "versions": doc.get("versions")}))
+        except (KeyError, IndexError, TypeError, AttributeError, ValueError) as exc:
+            raise InputError(f"malformed outputs ({type(exc).__name__}: {exc}); rerun the study or fit", where) from None
     prov = rep.section("Configurations and versions")
     prov.paragraph("The resolved configuration and the software versions that made each input "
                    f"(report built by ahs {_git(['describe', '--always', '--dirty']) or 'outside a git checkout'}).")
