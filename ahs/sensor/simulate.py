@@ -90,6 +90,9 @@ class SimulationSpec:
             raise InputError(f"frame_step must be between 1 and 1000, got {self.frame_step}")
         if not 1 <= self.density <= 16:
             raise InputError(f"density must be between 1 and 16, got {self.density}")
+        for name in ("subject_seed", "motion_seed"):
+            if not 0 <= getattr(self, name) < 2**63:  # numpy's SeedSequence takes non-negative ints
+                raise InputError(f"{name} must be a non-negative integer, got {getattr(self, name)}")
 
 
 def _log(msg: str, quiet: bool) -> None:

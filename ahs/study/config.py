@@ -185,10 +185,32 @@ def load_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = (
     for name, v in cfg.variants.items():
         from_dict(FitConfig, _merge(cfg.fit, v), where=str(p), prefix=f"variants.{name}.", overrides=overrides)
     from_dict(PosteriorConfig, cfg.sample, where=str(p), prefix="sample.", overrides=overrides)
+    if not cfg.sequences:
+        _check_simulation(cfg, p)
     for s in cfg.sequences:
         if not (p.parent / s).is_dir():
             raise InputError(f"sequences: no sequence folder {s} (resolved to {(p.parent / s).resolve()})", p)
     return cfg
+
+
+def _check_simulation(cfg: ExperimentConfig, path: Path) -> None:
+    """Every simulated sequence's spec is valid (checked now, not when its task runs)."""
+    from ahs.sensor.simulate import SimulationSpec
+
+    s = cfg.simulate
+    if not s.subject_seeds or not s.hands:
+        raise InputError("simulate: subject_seeds and hands must not be empty", path)
+    for seed in s.subject_seeds[1:]:
+        if not 0 <= seed < 2**63:
+            raise InputError(f"simulate: subject_seed must be a non-negative integer, got {seed}", path)
+    for hand in s.hands:
+        for noise in s.noises or (s.noise,):
+            for frames in s.frame_counts or (s.frames,):
+                try:
+                    SimulationSpec(subject_seed=s.subject_seeds[0], motion_seed=s.motion_seed, frames=frames,
+                                   sensor=s.sensor, hand=hand, noise=noise, background=s.background).validate()
+                except InputError as exc:
+                    raise InputError(f"simulate: {exc}", path) from None
 
 
 def fit_settings(cfg: ExperimentConfig, variant: str | None) -> dict[str, Any]:

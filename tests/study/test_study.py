@@ -59,6 +59,12 @@ def test_parent_inheritance_and_overrides(tmp_path):
     ('name = "x"\nkind = "comparison"\n[sample]\nsampler = { walkerz = 3 }', "sample.sampler.walkerz"),
     ('name = "x"\nkind = "comparison"\nsequences = ["nowhere"]', "no sequence folder nowhere"),
     ('name = "x"\nkind = "comparison"\n[simulate]\nframe_counts = [0]', "frame_counts must be >= 1"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nhands = ["middle"]', "simulate: unknown handedness"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nnoises = ["loud"]', "simulate: unknown noise model"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nsensor = "nope"', "simulate: unknown sensor"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nmotion_seed = -1', "motion_seed must be a non-negative"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nsubject_seeds = [1, -2]', "subject_seed must be a non-negative"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nsubject_seeds = []', "must not be empty"),
 ])
 def test_bad_experiment_files_name_file_and_key(tmp_path, text, needle):
     p = tmp_path / "x.toml"
