@@ -47,6 +47,9 @@ class SimulateSection:
     Every subject seed x hand x noise x frame count is one sequence.  ``noises`` and
     ``frame_counts`` are the study's conditions; left empty, the single ``noise`` and
     ``frames`` are used and the sequence names carry no condition suffix.
+    ``distance`` (m) places the hand for every sequence (None: the simulator's default,
+    0.3 m beyond the sensor's near limit); a noise model of another sensor needs the
+    hand inside that sensor's range too (Kinect v1: 0.5 m and beyond).
     """
 
     subject_seeds: tuple[int, ...] = (0,)
@@ -58,8 +61,11 @@ class SimulateSection:
     background: str = "wall"
     noises: tuple[str, ...] = ()
     frame_counts: tuple[int, ...] = ()
+    distance: float | None = None
 
     def __post_init__(self) -> None:
+        if self.distance is not None and not 0.1 <= self.distance <= 5.0:
+            raise ValueError(f"distance must be between 0.1 and 5 m, got {self.distance}")
         if any(f < 1 for f in (self.frames, *self.frame_counts)):
             raise ValueError("frames and frame_counts must be >= 1")
         if len(set(self.subject_seeds)) != len(self.subject_seeds):
@@ -208,7 +214,8 @@ def _check_simulation(cfg: ExperimentConfig, path: Path) -> None:
             for frames in s.frame_counts or (s.frames,):
                 try:
                     SimulationSpec(subject_seed=s.subject_seeds[0], motion_seed=s.motion_seed, frames=frames,
-                                   sensor=s.sensor, hand=hand, noise=noise, background=s.background).validate()
+                                   sensor=s.sensor, hand=hand, noise=noise, background=s.background,
+                                   distance=s.distance).validate()
                 except InputError as exc:
                     raise InputError(f"simulate: {exc}", path) from None
 

@@ -274,7 +274,8 @@ def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[Tas
         after: tuple[str, ...] = ()
         if seq.subject is not None:
             spec = {"subject_seed": seq.subject, "motion_seed": s.motion_seed, "frames": seq.frames,
-                    "sensor": s.sensor, "hand": seq.hand, "noise": seq.noise, "background": s.background}
+                    "sensor": s.sensor, "hand": seq.hand, "noise": seq.noise, "background": s.background,
+                    "distance": s.distance}
             tasks.append(Task(f"simulate {seq.sid}", task_simulate, {"out": str(seq.path), "spec": spec}, seq.path))
             after = (f"simulate {seq.sid}",)
         for variant in sorted(cfg.variants) or [None]:
