@@ -65,6 +65,7 @@ def test_parent_inheritance_and_overrides(tmp_path):
     ('name = "x"\nkind = "comparison"\n[simulate]\nmotion_seed = -1', "motion_seed must be a non-negative"),
     ('name = "x"\nkind = "comparison"\n[simulate]\nsubject_seeds = [1, -2]', "subject_seed must be a non-negative"),
     ('name = "x"\nkind = "comparison"\n[simulate]\nsubject_seeds = []', "must not be empty"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\ndistance = 0.01', "distance must be between"),
 ])
 def test_bad_experiment_files_name_file_and_key(tmp_path, text, needle):
     p = tmp_path / "x.toml"
