@@ -197,11 +197,11 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ahs.study.runner import run_experiment
+    from ahs.report.build import run_and_report
 
     if not args.config.is_file():
         raise InputError("no such experiment file", args.config)
-    summary = run_experiment(args.config, args.overrides, force=args.force, smoke=args.smoke,
+    summary = run_and_report(args.config, args.overrides, force=args.force, smoke=args.smoke,
                              outputs=args.outputs, scheduler=args.scheduler,
                              report=False if args.no_report else None)
     line = f"ahs: {summary['experiment']}: {len(summary['runs'])} runs summarised"

@@ -453,3 +453,23 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
 
         print_pdf(index, out / "report.pdf")
     return index
+
+
+def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = (), report: bool | None = None,
+                   **kwargs: Any) -> dict[str, Any]:
+    """``ahs run``: run (or resume) the experiment, then build its report into
+    ``outputs/<name>/report/`` unless ``report`` (default: the config's ``report``) is
+    false.  Keyword arguments go to :func:`ahs.study.runner.run_experiment`; the
+    returned summary gets ``"report"``, the HTML's path, when one was built."""
+    import sys
+
+    from ahs.study.runner import run_experiment
+
+    summary = run_experiment(path, overrides, **kwargs)
+    if summary.pop("report_wanted") if report is None else report:
+        root = Path(summary["root"])
+        index = build_report([root], root / "report")
+        print(f"ahs run: {root.name}: report in {index}", file=sys.stderr, flush=True)
+        summary = {**summary, "report": str(index)}
+    summary.pop("report_wanted", None)
+    return summary

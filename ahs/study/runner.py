@@ -19,7 +19,7 @@ Output layout::
       fits/<fit>/             one fit each (CONTRACT.md), <fit> = <seq>[_<variant>][_<method>]
       fits/<fit>/posterior/   shape posteriors (``ahs sample``), where sampled
       summary.json, *.png     the study's summary
-      report/index.html       the report (``ahs report``)
+      report/index.html       the report (``ahs run`` builds it with ``ahs report``)
 """
 
 from __future__ import annotations
@@ -333,8 +333,7 @@ def _check_outputs_match(root: Path, resolved: dict[str, Any]) -> None:
 
 def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = (), force: bool = False,
                    smoke: bool = False, outputs: str | Path = "outputs",
-                   executor: Executor | None = None, scheduler: str | None = None,
-                   report: bool | None = None) -> dict[str, Any]:
+                   executor: Executor | None = None, scheduler: str | None = None) -> dict[str, Any]:
     """Run (or resume) the experiment in ``path``; returns its summary.
 
     Args:
@@ -345,7 +344,8 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
         outputs: the outputs root.
         executor: run the tasks here (tests); else :func:`make_executor` (``scheduler``).
         scheduler: address of a Dask distributed scheduler; None: local processes.
-        report: build the report (default: the config's ``report``).
+
+    The report is built downstream, by :func:`ahs.report.build.run_and_report`.
     """
     cfg = load_experiment(path, overrides, smoke=smoke)
     if Path(outputs).exists() and not Path(outputs).is_dir():
@@ -372,13 +372,7 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
 
     summary = SUMMARIES[cfg.kind](cfg, root, study_sequences(cfg, root, config_dir))
     _log(f"{cfg.name}: summary in {root / 'summary.json'}")
-    if cfg.report if report is None else report:
-        from ahs.report.build import build_report
-
-        index = build_report([root], root / "report")
-        summary = {**summary, "report": str(index)}
-        _log(f"{cfg.name}: report in {index}")
-    return summary
+    return {**summary, "root": str(root), "report_wanted": cfg.report}
 
 
 def _versions() -> dict[str, Any]:

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from ahs.study.config import load_experiment
+from ahs.report.build import run_and_report
 from ahs.study.runner import run_experiment, study_tasks
 from tests.conftest import real_data_dir
 
@@ -42,7 +43,7 @@ def _smoke(path: Path, root: Path) -> dict:
     if path.stem not in _RUNS:
         if _needs_real(path) and real_data_dir() is None:
             pytest.skip("the real frames (../shared/data/real) are not beside this checkout")
-        _RUNS[path.stem] = run_experiment(path, smoke=True, outputs=root)
+        _RUNS[path.stem] = run_and_report(path, smoke=True, outputs=root)
     return _RUNS[path.stem]
 
 
@@ -113,7 +114,7 @@ def test_a_rerun_reuses_every_task_and_gives_the_same_summary(smoke_root, capsys
     path = REPO / "experiments" / "fit_comparison.toml"
     first = _smoke(path, smoke_root)
     capsys.readouterr()
-    again = run_experiment(path, smoke=True, outputs=smoke_root, report=False)
+    again = run_experiment(path, smoke=True, outputs=smoke_root)
     err = capsys.readouterr().err
     assert "tasks done earlier, reused" in err and "finished in" not in err
     assert again["runs"] == first["runs"]
@@ -125,7 +126,7 @@ def test_a_changed_config_does_not_reuse_stale_outputs(smoke_root):
     path = REPO / "experiments" / "fit_comparison.toml"
     _smoke(path, smoke_root)
     with pytest.raises(InputError, match="another config.*fit.data.n_points"):
-        run_experiment(path, ["fit.data.n_points=160"], smoke=True, outputs=smoke_root, report=False)
+        run_experiment(path, ["fit.data.n_points=160"], smoke=True, outputs=smoke_root)
 
 
 def test_the_same_study_through_a_dask_local_cluster_gives_the_same_results(smoke_root, tmp_path):
@@ -134,8 +135,7 @@ def test_the_same_study_through_a_dask_local_cluster_gives_the_same_results(smok
     local = _smoke(path, smoke_root)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster:
-        dask = run_experiment(path, smoke=True, outputs=tmp_path, scheduler=cluster.scheduler_address,
-                              report=False)
+        dask = run_experiment(path, smoke=True, outputs=tmp_path, scheduler=cluster.scheduler_address)
     assert len(dask["runs"]) == len(local["runs"]) == 3
     for a, b in zip(local["runs"], dask["runs"]):
         assert (a["fit"], a["method"]) == (b["fit"], b["method"])
