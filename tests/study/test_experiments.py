@@ -182,3 +182,17 @@ def test_a_report_combines_a_study_and_a_single_fit(smoke_root, tmp_path):
     html = index.read_text()
     assert "Study fit_comparison" in html and "Fit s201_left_sensor_f3_render" in html
     assert html.count("<figure") >= 8 and "Configurations and versions" in html
+
+
+def test_fit_start_refuses_a_fit_it_cannot_continue(smoke_root, tmp_path, capsys):
+    from ahs.cli import main
+
+    _smoke(REPO / "experiments" / "fit_comparison.toml", smoke_root)
+    root = smoke_root / "fit_comparison_smoke"
+    seq = root / "sequences" / "s201_left_sensor_f3"
+    args = ["fit", str(seq), "--out", str(tmp_path / "f"), "--method", "both", "--quiet",
+            "--start", str(root / "fits" / "s201_left_sensor_f3_render")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "continues a correspondence fit" in err[0], err
+    assert not (tmp_path / "f").exists()
