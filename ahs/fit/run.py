@@ -122,12 +122,12 @@ def run_fit(
     # input gives one line only; skipped frames are announced by the readers' warnings.
     seq = read_sequence(seq_path)
     data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed)
-    _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}; "
-           f"segmented {data.n_frames} frames ({len(data.skipped)} skipped), {cfg.data.n_points} points each, "
-           f"{data.handedness} hand", quiet)
     model = load_hand(data.handedness, cfg.model.surface)
     t1 = time.perf_counter()
     first = _start_outcome(start, method, data, model) if start is not None else None
+    _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}; "
+           f"segmented {data.n_frames} frames ({len(data.skipped)} skipped), {cfg.data.n_points} points each, "
+           f"{data.handedness} hand", quiet)
     if first is not None:
         init, info = first.params, {"start": str(start)}
         _stage(f"starting from {start}", quiet)

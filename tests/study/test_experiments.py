@@ -190,7 +190,7 @@ def test_fit_start_refuses_a_fit_it_cannot_continue(smoke_root, tmp_path, capsys
     _smoke(REPO / "experiments" / "fit_comparison.toml", smoke_root)
     root = smoke_root / "fit_comparison_smoke"
     seq = root / "sequences" / "s201_left_sensor_f3"
-    args = ["fit", str(seq), "--out", str(tmp_path / "f"), "--method", "both", "--quiet",
+    args = ["fit", str(seq), "--out", str(tmp_path / "f"), "--method", "both",
             "--start", str(root / "fits" / "s201_left_sensor_f3_render")]
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
