@@ -332,7 +332,8 @@ def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> N
              "in 90 % (Gaussian)", "median |z|", "sd factor for 90 %"], rows,
             caption="Fraction of true lengths inside the posterior's central intervals (empirical quantiles of the "
                     "chain, and mean ± z sd), the median |z-score| of the truth, and how much wider the posterior "
-                    "would have to be for 90 % coverage.")
+                    "would have to be for 90 % coverage.",
+            formats=[None, ".0f", ".1%", ".1%", ".1%", ".1%", ".2f", ".1f"])
     if (root / "calibration.png").is_file():
         s.figure(root / "calibration.png", caption=(
             "Calibration curve: the fraction of true lengths inside the central interval against the interval's "
@@ -350,7 +351,7 @@ def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> N
     if per:
         s.table(["quantity", "in 90 % (MCMC, Gaussian)", "in 90 % (Laplace, Gaussian)"],
                 [[k, v, cov.get("laplace", {}).get("per_quantity_in90", {}).get(k)] for k, v in per.items()],
-                caption="Coverage at the 90 % level per derived length.")
+                caption="Coverage at the 90 % level per derived length.", formats=[None, ".0%", ".0%"])
     runs = summary.get("runs", [])
     rows = []
     for r in runs:

@@ -81,7 +81,8 @@ caption { caption-side: top; text-align: left; padding: 0 0 0.4rem; color: #2b2f
 th, td { border: 1px solid #c9ced4; padding: 0.28rem 0.65rem; vertical-align: top; }
 thead th { background: #eef0f3; font-weight: 600; text-align: left; }
 tbody tr:nth-child(even) { background: #fafbfc; }
-th.num, td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+th.num { text-align: right; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 td.na { color: #8a9096; }
 figure { margin: 1.6rem auto; text-align: center; }
 figure img { max-width: 100%; height: auto; display: block; margin: 0 auto; }

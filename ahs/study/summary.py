@@ -102,11 +102,20 @@ def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[st
 
 
 def _groups(rows: list[dict[str, Any]], by: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Rows grouped by the fields ``by``, in the order the rows (the study's tasks) have
+    them (so noise levels and methods keep the config's order), frame counts ascending."""
     keys: dict[tuple, list[dict[str, Any]]] = {}
+    first: dict[str, dict[Any, int]] = {b: {} for b in by}
     for r in rows:
         keys.setdefault(tuple(r[b] for b in by), []).append(r)
+        for b in by:
+            first[b].setdefault(r[b], len(first[b]))
+
+    def order(k: tuple) -> tuple:
+        return tuple((v if isinstance(v, int) and b == "frames" else first[b][v]) for b, v in zip(by, k))
+
     out = []
-    for k in sorted(keys, key=lambda k: tuple("" if v is None else str(v).zfill(6) for v in k)):
+    for k in sorted(keys, key=order):
         rs = keys[k]
         g = dict(zip(by, k))
         g["n"] = len(rs)
