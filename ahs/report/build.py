@@ -361,7 +361,8 @@ def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> N
                          v["laplace"]["sd"]])
     p = sec.section("Per subject")
     p.table(["fit", "quantity", "truth (mm)", "posterior mean (mm)", "posterior sd (mm)", "z of the truth",
-             "Laplace sd (mm)"], rows, caption="Every subject and derived length.")
+             "Laplace sd (mm)"], rows, caption="Every subject and derived length.",
+            formats=[None, None, ".2f", ".2f", ".3f", ".2f", ".3f"])
     fits = summary.get("fits", [])
     if fits:
         from ahs.study.summary import MEASURES, mean_ci
