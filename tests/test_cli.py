@@ -93,6 +93,8 @@ def test_output_path_that_is_a_file(tmp_path):
     (["run", "{repo}/experiments/quickstart.toml", "--smoke", "--outputs", "{tmp}/afile"], "--outputs"),
     (["run", "{repo}/experiments/quickstart.toml", "--smoke", "--outputs", "{tmp}/o", "--set", "fit.data.n_pointz=3"],
      "--set: unknown key fit.data.n_pointz"),
+    (["run", "{repo}/experiments/quickstart.toml", "--smoke", "--outputs", "{tmp}/o", "--scheduler", "nowhere"],
+     "cannot reach a Dask scheduler"),
     (["report", "{tmp}/afile", "--out", "{tmp}/r"], "not a folder"),
     (["sample", "{tmp}/nowhere"], "not a fit folder"),
     (["segment", "{tmp}/afile", "--out", "{tmp}/m"], "is a file"),

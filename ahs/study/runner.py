@@ -354,16 +354,17 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     resolved = to_dict(cfg)
     if not force:
         _check_outputs_match(root, resolved)
-    root.mkdir(parents=True, exist_ok=True)
-    write_json(root / "config.json", {"config": resolved, "source": str(path), "smoke": smoke,
-                                      "overrides": list(overrides), "versions": _versions()})
     config_dir = Path(path).resolve().parent
     tasks = study_tasks(cfg, root, config_dir)
-    _log(f"{cfg.name}: {len(tasks)} tasks -> {root}")
     close = None
     if executor is None and any(force or not t.out.exists() for t in tasks):
+        # Before anything is written: an unreachable scheduler leaves no outputs.
         executor, close = make_executor(scheduler, len(tasks))
     try:
+        root.mkdir(parents=True, exist_ok=True)
+        write_json(root / "config.json", {"config": resolved, "source": str(path), "smoke": smoke,
+                                          "overrides": list(overrides), "versions": _versions()})
+        _log(f"{cfg.name}: {len(tasks)} tasks -> {root}")
         run_tasks(tasks, executor, force)
     finally:
         if close is not None:
