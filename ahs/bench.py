@@ -47,7 +47,7 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
     from ahs.fit.data import prepare_data
     from ahs.fit.render import jacobian_mode
     from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
-    from ahs.fit.types import FitParams
+    from ahs.fit.metrics import true_params
     from ahs.model.hand import load_hand
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
     from ahs.sensor.variant import ensure_variant
@@ -60,10 +60,7 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
                                quiet=True)
         data = prepare_data(Path(tmp) / "seq", n_points=400)
     model = load_hand(gt["handedness"])
-    kappa = np.asarray(gt["kappa"])
-    theta = np.asarray([f["theta"] for f in gt["frames"]])
-    core = model.rest_vertices(kappa).points
-    truth = FitParams(core, kappa, theta, np.zeros((1,) + core.shape))
+    truth = true_params(model, gt)
     rng = np.random.default_rng(0)
     rows = []
     for stride in strides:
@@ -208,7 +205,7 @@ def bench_sample(steps: int = 600, walkers: int = 32, frames: int = 15, quiet: b
     default posterior (points likelihood, 7 shape parameters) on a simulated sequence
     at its true parameters (a fit's cost is not part of sampling)."""
     from ahs.fit.data import prepare_data
-    from ahs.fit.types import FitParams
+    from ahs.fit.metrics import true_params
     from ahs.infer.diagnostics import diagnose
     from ahs.infer.likelihood import LikelihoodConfig, make_likelihood
     from ahs.infer.posterior import find_map, laplace
@@ -221,10 +218,7 @@ def bench_sample(steps: int = 600, walkers: int = 32, frames: int = 15, quiet: b
         gt = simulate_sequence(Path(tmp) / "seq", SimulationSpec(subject_seed=2, frames=frames), quiet=True)
         data = prepare_data(Path(tmp) / "seq", n_points=800)
         model = load_hand(gt["handedness"])
-        kappa = np.asarray(gt["kappa"])
-        theta = np.asarray([f["theta"] for f in gt["frames"]])
-        core = model.rest_vertices(kappa).points
-        truth = FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
+        truth = true_params(model, gt)
         space = ShapeSpace.around(model, truth)
         t0 = time.perf_counter()
         lik = make_likelihood(space, data, LikelihoodConfig())

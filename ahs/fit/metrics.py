@@ -33,12 +33,22 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from ahs.errors import InputError
-from ahs.fit.types import FitData
+from ahs.fit.types import FitData, FitParams
 
-__all__ = ["point_surface_distance", "e_d2m", "e_m2d", "silhouette_distance", "gt_metrics",
+__all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_distance", "gt_metrics",
            "surface_distances", "rigid_align", "bone_lengths_mm"]
 
 Mesh = tuple[npt.ArrayLike, npt.ArrayLike]
+
+
+def true_params(model: Any, gt: dict[str, Any]) -> FitParams:
+    """The simulator's true parameters (``gt/params.json`` as a dict) as :class:`FitParams`
+    of ``model``: the template retargeted to the true bone lengths, the true poses, no
+    instance offsets.  Evaluation and benchmarks only; no fitter reads ``gt/``."""
+    kappa = np.asarray(gt["kappa"], dtype=np.float64)
+    theta = np.asarray([f["theta"] for f in gt["frames"]], dtype=np.float64)
+    core = model.rest_vertices(kappa).points
+    return FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
 
 
 def _mesh(m: Mesh) -> tuple[np.ndarray, np.ndarray]:

@@ -124,7 +124,7 @@ def run_fit(
     data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed)
     model = load_hand(data.handedness, cfg.model.surface)
     t1 = time.perf_counter()
-    first = _start_outcome(start, method, data, model) if start is not None else None
+    first, record = _start_outcome(start, method, data, model) if start is not None else (None, None)
     _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}; "
            f"segmented {data.n_frames} frames ({len(data.skipped)} skipped), {cfg.data.n_points} points each, "
            f"{data.handedness} hand", quiet)
@@ -140,7 +140,6 @@ def run_fit(
     timings: dict[str, float] = {"prepare_s": t1 - t0, "init_s": t2 - t1}
     params, outcome = init, first
     start_fit_s = float(first.timings.get("fit_s", 0.0)) if first is not None else 0.0
-    record = first.extra.pop("_stage_record") if first is not None else None
     if record is not None and method == "both":
         stages["correspondence"] = record
     elif method in ("correspondence", "both"):
@@ -186,8 +185,9 @@ def run_fit(
 
 
 
-def _start_outcome(start: str | Path, method: str, data: Any, model: Any) -> Any:
-    """An earlier fit of the same frames as a :class:`FitOutcome` to continue from."""
+def _start_outcome(start: str | Path, method: str, data: Any, model: Any) -> tuple[Any, dict[str, Any]]:
+    """An earlier fit of the same frames as a :class:`FitOutcome` to continue from, and
+    its record as a stage of ``both`` (metrics, energies, timings)."""
     from ahs.fit.result import read_fit
     from ahs.fit.types import FitOutcome
 
@@ -209,7 +209,7 @@ def _start_outcome(start: str | Path, method: str, data: Any, model: Any) -> Any
               "energies": dict(fit.energies), "timings": dict(fit.timings)}
     return FitOutcome(params=fit.params, energies=dict(fit.energies), history=list(fit.history),
                       timings=dict(fit.timings), method=fit.method, config=fit.config,
-                      extra={**{k: v for k, v in fit.extra.items() if k != "init"}, "_stage_record": record})
+                      extra={k: v for k, v in fit.extra.items() if k != "init"}), record
 
 
 def _stage_record(outcome: Any, metrics: dict[str, Any]) -> dict[str, Any]:

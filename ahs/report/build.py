@@ -17,6 +17,7 @@ example), ``convergence`` (energy curves); then the configs and versions.
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 from pathlib import Path
@@ -92,19 +93,26 @@ def _sequence_of(fit_dir: Path, doc: dict[str, Any]) -> Path | None:
     return cand if cand.is_dir() else None
 
 
+@functools.lru_cache(maxsize=4)
+def _observed(seq_path: str) -> tuple[Any, np.ndarray]:
+    """A sequence and its hand masks, read and segmented once for all its fits' figures."""
+    from ahs.io.sequence import read_sequence
+    from ahs.segment import segment_sequence
+
+    seq = read_sequence(seq_path)
+    return seq, segment_sequence(seq)
+
+
 def depth_comparisons(sec: Section, fit_dir: Path, doc: dict[str, Any], n: int = EXAMPLE_FRAMES) -> None:
     """Observed against rendered depth, and the residual map, for ``n`` frames."""
     from ahs.io.ply import read_ply
-    from ahs.io.sequence import read_sequence
-    from ahs.segment import segment_sequence
     from ahs.sensor.render import DepthRenderer
 
     seq_path = _sequence_of(fit_dir, doc)
     if seq_path is None:
         sec.paragraph(f"The fitted sequence {doc.get('sequence')} is not there; no depth comparison.")
         return
-    seq = read_sequence(seq_path)
-    masks = segment_sequence(seq)
+    seq, masks = _observed(str(seq_path.resolve()))
     stems = list(doc.get("stems", []))
     pick = sorted({stems[int(round(k))] for k in np.linspace(0, len(stems) - 1, min(n, len(stems)))},
                   key=stems.index) if stems else []

@@ -10,6 +10,7 @@ import pytest
 
 from ahs.fit.data import prepare_data
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, padded_rows
+from ahs.fit.metrics import true_params
 from ahs.fit.types import FitParams
 from ahs.model.hand import load_hand
 from ahs.sensor.camera import ray_directions
@@ -25,12 +26,9 @@ def case(tmp_path_factory):
                                                frame_step=4), quiet=True)
     data = prepare_data(out, n_points=300)
     model = load_hand("left")
-    kappa = np.asarray(gt["kappa"])
-    theta = np.asarray([f["theta"] for f in gt["frames"]])
-    core = model.rest_vertices(kappa).points
-    truth = FitParams(core, kappa, theta, np.zeros((2,) + core.shape))
+    truth = true_params(model, gt)
     rng = np.random.default_rng(7)
-    th = theta.copy()
+    core, kappa, th = truth.core, truth.kappa, truth.theta.copy()
     th[:, 6:] += rng.normal(0, 0.03, th[:, 6:].shape)
     th[:, 3:6] += rng.normal(0, 0.003, th[:, 3:6].shape)
     k2 = kappa * (1 + rng.normal(0, 0.01, kappa.shape))

@@ -13,6 +13,7 @@ from ahs.config import from_dict, to_dict
 from ahs.fit.data import prepare_data
 from ahs.fit.render import RenderConfig, RenderFitter
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, closest_points, triangle_supports
+from ahs.fit.metrics import true_params
 from ahs.fit.types import FitParams
 from ahs.model.hand import load_hand
 from ahs.sensor.simulate import SimulationSpec, simulate_sequence
@@ -24,10 +25,7 @@ def sim(tmp_path_factory):
     gt = simulate_sequence(out, SimulationSpec(subject_seed=9, motion_seed=4, frames=3, frame_step=4), quiet=True)
     data = prepare_data(out, n_points=300)
     model = load_hand("left")
-    kappa = np.asarray(gt["kappa"])
-    theta = np.asarray([f["theta"] for f in gt["frames"]])
-    core = model.rest_vertices(kappa).points
-    truth = FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
+    truth = true_params(model, gt)
     return out, model, data, truth
 
 

@@ -11,6 +11,7 @@ import pytest
 from ahs.errors import InputError
 from ahs.fit.result import (FORMAT, compute_metrics, posed_surfaces, read_fit, software_versions,
                             strict_json, write_fit)
+from ahs.fit.metrics import true_params
 from ahs.fit.types import FitData, FitOutcome, FitParams, FrameData
 from ahs.io.ply import read_ply
 from ahs.model import kinematics as kin
@@ -177,10 +178,7 @@ def test_compute_metrics_with_ground_truth(tmp_path):
                                                              noise="none"), quiet=True)
     data = prepare_data(tmp_path / "seq", n_points=300)
     model = load_hand("left")
-    kappa = np.asarray(gt["kappa"])
-    theta = np.asarray([f["theta"] for f in gt["frames"]])
-    core = model.rest_vertices(kappa).points
-    params = FitParams(core, kappa, theta, np.zeros((2,) + core.shape))
+    params = true_params(model, gt)
     m = compute_metrics(model, params, data)
     assert set(m["per_frame"]) == {"000", "008"} and m["E_d2m_mm"] < 3.0  # stems: video frame numbers
     # Outside pixels: mostly the wrist stub of the model, which the segmenter cuts off.

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from ahs.fit.data import prepare_data
-from ahs.fit.types import FitOutcome, FitParams
+from ahs.fit.metrics import true_params
+from ahs.fit.types import FitOutcome
 from ahs.infer.likelihood import LikelihoodConfig, PointLikelihood
 from ahs.infer.posterior import PosteriorConfig, laplace
 from ahs.infer.sampler import SamplerConfig
@@ -29,10 +30,7 @@ def case(tmp_path_factory):
     gt = simulate_sequence(seq, SimulationSpec(subject_seed=12, motion_seed=1, frames=4, frame_step=6), quiet=True)
     data = prepare_data(seq, n_points=300)
     model = load_hand("left")
-    kappa = np.asarray(gt["kappa"])
-    theta = np.asarray([f["theta"] for f in gt["frames"]])
-    core = model.rest_vertices(kappa).points
-    params = FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
+    params = true_params(model, gt)
     outcome = FitOutcome("correspondence", params, {"total": 0.0}, [], {}, {"data": {"n_points": 300, "seed": 0}})
     fit = root / "fit"
     write_fit(fit, outcome, model, data, compute_metrics(model, params, data))
