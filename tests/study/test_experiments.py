@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -12,15 +13,15 @@ import pytest
 from ahs.study.config import load_experiment
 from ahs.report.build import run_and_report
 from ahs.study.runner import run_experiment, study_tasks
-from tests.conftest import real_data_dir
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED = sorted((REPO / "experiments").glob("*.toml"))
 EXPECTED = {"quickstart", "fit_comparison", "uncertainty_study", "ablations", "real_sr305", "convergence"}
 
 
-def _needs_real(path: Path) -> bool:
-    return "sequences" in path.read_text()
+def _missing_real(path: Path) -> bool:
+    """The config names real sequences (the key, not the word in a comment) that are not here."""
+    return any(not (path.parent / q).is_dir() for q in tomllib.loads(path.read_text()).get("sequences", []))
 
 
 def _ids(p: Path) -> str:
@@ -41,7 +42,7 @@ _RUNS: dict[str, dict] = {}
 
 def _smoke(path: Path, root: Path) -> dict:
     if path.stem not in _RUNS:
-        if _needs_real(path) and real_data_dir() is None:
+        if _missing_real(path):
             pytest.skip("the real frames (../shared/data/real) are not beside this checkout")
         _RUNS[path.stem] = run_and_report(path, smoke=True, outputs=root)
     return _RUNS[path.stem]
@@ -49,7 +50,7 @@ def _smoke(path: Path, root: Path) -> dict:
 
 @pytest.mark.parametrize("path", SHIPPED, ids=_ids)
 def test_every_shipped_experiment_runs_at_its_smoke_size(path, smoke_root):
-    cfg = load_experiment(path, smoke=True) if not (_needs_real(path) and real_data_dir() is None) else None
+    cfg = None if _missing_real(path) else load_experiment(path, smoke=True)
     summary = _smoke(path, smoke_root)
     root = smoke_root / f"{path.stem}_smoke"
     assert (root / "config.json").is_file() and (root / "summary.json").is_file()

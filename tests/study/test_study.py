@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -11,7 +12,6 @@ from ahs.errors import InputError
 from ahs.io.atomic import atomic_dir
 from ahs.study.config import load_experiment
 from ahs.study.runner import Task, run_tasks
-from tests.conftest import real_data_dir
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED = sorted((REPO / "experiments").glob("*.toml"))
@@ -24,7 +24,8 @@ def test_there_are_shipped_experiments():
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
 @pytest.mark.parametrize("smoke", [False, True])
 def test_every_shipped_config_loads(path, smoke):
-    if "sequences" in path.read_text() and real_data_dir() is None:
+    seqs = tomllib.loads(path.read_text()).get("sequences", [])
+    if any(not (path.parent / q).is_dir() for q in seqs):
         with pytest.raises(InputError, match="no sequence folder"):
             load_experiment(path, smoke=smoke)
         pytest.skip("the real frames (../shared/data/real) are not beside this checkout")
