@@ -17,6 +17,9 @@ from ahs import __version__
 from ahs.errors import InputError
 
 
+FORCE_HELP = "replace an earlier output of the same kind in --out (never anything ahs did not write)"
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2, like every other bad input
         self.exit(2, f"ahs: error: {message}\n")
@@ -37,6 +40,7 @@ def _build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="seed of the random pose")
     e.add_argument("--density", type=int, default=3,
                    help="limit-surface samples per patch edge, density^2 triangles per face (default 3)")
+    e.add_argument("--force", action="store_true", help=FORCE_HELP)
     c = msub.add_parser("check", help="check surface.ply against an independent Loop subdivision")
     c.add_argument("dir", type=Path, help="a folder written by 'ahs model export'")
     c.add_argument("--levels", type=int, default=5, help="igl.loop levels (default 5)")
@@ -55,10 +59,12 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--density", type=int, default=3, help="limit-surface samples per patch edge (default 3)")
     s.add_argument("--frame-step", type=int, default=8,
                    help="video frames (30 fps) between keyframes; stems are frame numbers (default 8)")
+    s.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     g = sub.add_parser("segment", help="segment the hand in every frame of a sequence and save the masks")
     g.add_argument("seq", type=Path, help="a sequence folder (CONTRACT.md)")
     g.add_argument("--out", required=True, type=Path, help="folder for <stem>_mask.png and <stem>_overlay.png")
+    g.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     f = sub.add_parser("fit", help="fit the hand model to a depth sequence (CONTRACT.md outputs)")
     f.add_argument("seq", type=Path, help="a sequence folder (CONTRACT.md)")
@@ -72,6 +78,7 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="start from this earlier fit of the same sequence instead of the automatic "
                         "initialisation (with --method both: refine a correspondence fit)")
     f.add_argument("--quiet", action="store_true", help="no progress lines")
+    f.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     r = sub.add_parser("run", help="run (or resume) an experiment config")
     r.add_argument("config", type=Path, help="an experiments/*.toml file")
@@ -90,6 +97,7 @@ def _build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, required=True, help="the report folder (index.html is written there)")
     rp.add_argument("--title", default=None, help="the report's title")
     rp.add_argument("--pdf", action="store_true", help="also print it to report.pdf (headless Chromium)")
+    rp.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     sm = sub.add_parser("sample", help="sample the shape posterior of a fit (writes FIT/posterior/)")
     sm.add_argument("fit", type=Path, help="a fit folder written by 'ahs fit'")
@@ -104,6 +112,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override one setting, e.g. likelihood.frames=5 (repeatable)")
     sm.add_argument("--quiet", action="store_true", help="no progress lines")
+    sm.add_argument("--force", action="store_true", help="replace the fit's earlier posterior/")
 
     b = sub.add_parser("bench", help="speed measurements")
     bsub = b.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
@@ -129,7 +138,7 @@ def _build_parser() -> argparse.ArgumentParser:
 def _model_export(args: argparse.Namespace) -> int:
     from ahs.export import export_model
 
-    info = export_model(args.out, args.hand, args.pose, args.seed, args.density)
+    info = export_model(args.out, args.hand, args.pose, args.seed, args.density, force=args.force)
     print(
         f"ahs: wrote {args.out}/control.ply ({info['control']['vertices']} vertices, "
         f"{info['control']['faces']} faces) and surface.ply ({info['surface']['vertices']} vertices, "
@@ -157,25 +166,25 @@ def _simulate(args: argparse.Namespace) -> int:
         sensor=args.sensor, hand=args.hand, noise=args.noise, background=args.background,
         forearm=not args.no_forearm, density=args.density, frame_step=args.frame_step,
     )
-    p = simulate_sequence(args.out, spec)
+    p = simulate_sequence(args.out, spec, force=args.force)
     print(f"ahs: wrote {args.out} ({args.frames} frames, {p['sensor']}, {args.hand} hand, "
           f"subject {args.subject_seed}: {p['subject']['hand_length_mm']:.0f} mm long)")
     return 0
 
 
 def _segment(args: argparse.Namespace) -> int:
+    from ahs.io.outputs import check_output
     from ahs.io.sequence import read_sequence
     from ahs.segment import no_hand_summary, save_masks, segment_frames
 
-    if args.out.resolve() == args.seq.resolve():
-        raise InputError("write the masks to another folder than the sequence", args.out)
+    check_output(args.out, "masks", args.force, inputs=(args.seq,))
     seq = read_sequence(args.seq)
     masks, _, failed = segment_frames(seq)
     if len(failed) == len(seq.stems):
         raise InputError(f"no usable frame: no hand found in any frame ({no_hand_summary(seq, failed)})", seq.path)
     for stem, why in failed.items():
         warnings.warn(f"{seq.frame_path(seq.stems.index(stem))}: {why}; its mask is empty")
-    save_masks(seq, masks, args.out)
+    save_masks(seq, masks, args.out, force=args.force)
     px = masks.reshape(len(masks), -1).sum(axis=1)
     print(f"ahs: segmented {len(seq.stems)} frames of {args.seq} (hand pixels {px.min()}-{px.max()}"
           + (f"; {len(failed)} without a hand" if failed else "") + f"); masks and overlays in {args.out}")
@@ -186,7 +195,7 @@ def _fit(args: argparse.Namespace) -> int:
     from ahs.fit.run import load_fit_config, run_fit
 
     cfg = load_fit_config(args.config, args.overrides)
-    m = run_fit(args.seq, args.out, args.method, cfg, quiet=args.quiet, start=args.start)
+    m = run_fit(args.seq, args.out, args.method, cfg, quiet=args.quiet, start=args.start, force=args.force)
     line = f"ahs: wrote {args.out}: E_d2m {m['E_d2m_mm']:.2f} mm, E_m2d {m['E_m2d_px']:.2f} px"
     gt = m.get("gt")
     if gt:
@@ -214,7 +223,7 @@ def _run(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from ahs.report.build import build_report
 
-    index = build_report(args.outputs, args.out, title=args.title, pdf=args.pdf)
+    index = build_report(args.outputs, args.out, title=args.title, pdf=args.pdf, force=args.force)
     print(f"ahs: wrote {index}" + (f" and {index.parent / 'report.pdf'}" if args.pdf else ""))
     return 0
 
@@ -239,7 +248,7 @@ def _sample(args: argparse.Namespace) -> int:
         if v is not None:
             sets.append(f"{key}={v!r}" if isinstance(v, str) else f"{key}={v}")
     cfg = load_config(PosteriorConfig, args.config, sets)
-    doc = run_posterior(args.fit, cfg, quiet=args.quiet, seq_path=args.seq)
+    doc = run_posterior(args.fit, cfg, quiet=args.quiet, seq_path=args.seq, force=args.force)
     sd = ", ".join(f"{k} {v['mcmc']['sd']:.2f}" for k, v in doc["quantities"].items())
     print(f"ahs: wrote {args.fit}/posterior: {doc['iterations']} steps, tau_max {doc['tau_max']:.1f}, "
           f"posterior sd (mm): {sd}")

@@ -9,6 +9,7 @@ import numpy as np
 from ahs import __version__
 from ahs.errors import InputError
 from ahs.io.atomic import atomic_dir, write_json
+from ahs.io.outputs import check_output
 from ahs.io.ply import write_ply
 from ahs.model import kinematics as kin
 from ahs.model.hand import load_hand
@@ -24,11 +25,13 @@ def export_model(
     pose: str = "rest",
     seed: int = 0,
     density: int = 3,
+    force: bool = False,
 ) -> dict:
     """Write ``control.ply``, ``surface.ply`` and ``model.json`` into ``out`` (atomically).
 
     Args:
-        out: output folder (replaced as a whole on success).
+        out: output folder: new or empty, or an earlier model export, replaced as a
+            whole only with ``force`` (:func:`ahs.io.outputs.check_output`).
         hand: "left" or "right".
         pose: "rest" (the template's rest pose) or "random" (a random plausible pose
             inside the joint limits, drawn with ``seed``).
@@ -46,8 +49,7 @@ def export_model(
     if not 1 <= density <= 32:
         raise InputError(f"density must be between 1 and 32, got {density}")
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", out)
+    check_output(out, "model", force)
     model = load_hand(hand)
     B = model.n_bones
     theta = kin.identity_pose(B)
@@ -76,7 +78,7 @@ def export_model(
             for n, h, t in zip(model.template.bone_names, heads.points, tails.points)
         ],
     }
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, kind="model") as tmp:
         write_ply(tmp / "control.ply", ctrl, model.template.faces, comment=f"ahs {hand} control mesh, {frame}, metres")
         write_ply(tmp / "surface.ply", pts, tris, comment=f"ahs {hand} Loop limit surface, {frame}, metres")
         write_json(tmp / "model.json", info)

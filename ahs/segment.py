@@ -78,7 +78,6 @@ from scipy.spatial import ConvexHull, QhullError
 from scipy.sparse.csgraph import dijkstra
 
 from ahs.errors import InputError
-from ahs.io.atomic import atomic_path
 from ahs.io.sequence import Sequence
 from ahs.sensor.camera import Intrinsics, pixel_area_m2
 
@@ -391,26 +390,29 @@ def no_hand_summary(seq: Sequence, failed: dict[str, str], n: int = 2) -> str:
     return "; ".join(items[:n]) + more
 
 
-def save_masks(seq: Sequence, masks: npt.ArrayLike, out_dir: str | Path) -> list[Path]:
+def save_masks(seq: Sequence, masks: npt.ArrayLike, out_dir: str | Path, force: bool = False) -> list[Path]:
     """Write ``<stem>_mask.png`` (8-bit, 255 = hand) and ``<stem>_overlay.png`` (depth in
-    grey, near = bright, hand tinted red) for each frame; returns the overlay paths."""
+    grey, near = bright, hand tinted red) for each frame; returns the overlay paths.
+
+    ``out_dir`` is written as a whole, atomically: it must be new or empty, or an
+    earlier mask folder (replaced only with ``force``), and never the sequence or a
+    folder holding or inside it (:func:`ahs.io.outputs.check_output`).
+    """
+    from ahs.io.atomic import atomic_dir
+    from ahs.io.outputs import check_output
+
     m = np.asarray(masks, dtype=bool)
     if m.shape != seq.raw.shape:
         raise ValueError(f"masks {m.shape} do not match the sequence {seq.raw.shape}")
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", out)
-    # Every image is made before the first is written, so a failure leaves the folder as
-    # it was; each file is then replaced atomically (the folder may hold other files).
-    images: list[tuple[Path, np.ndarray]] = []
-    for i, stem in enumerate(seq.stems):
-        images.append((out / f"{stem}_mask.png", (m[i] * 255).astype(np.uint8)))
-        images.append((out / f"{stem}_overlay.png", overlay_image(seq.depth(i), m[i])))
-    out.mkdir(parents=True, exist_ok=True)
-    for path, img in images:
-        with atomic_path(path) as tmp:
-            Image.fromarray(img).save(tmp, format="PNG")
-    return [p for p, _ in images[1::2]]
+    check_output(out, "masks", force, inputs=(seq.path,))
+    names = []
+    with atomic_dir(out, kind="masks") as tmp:
+        for i, stem in enumerate(seq.stems):
+            Image.fromarray((m[i] * 255).astype(np.uint8)).save(tmp / f"{stem}_mask.png", format="PNG")
+            Image.fromarray(overlay_image(seq.depth(i), m[i])).save(tmp / f"{stem}_overlay.png", format="PNG")
+            names.append(out / f"{stem}_overlay.png")
+    return names
 
 
 def overlay_image(depth: npt.ArrayLike, mask: npt.ArrayLike) -> np.ndarray:

@@ -24,6 +24,7 @@ metres), in the order of ``data.frames``.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence as Seq
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from ahs.errors import InputError
 from ahs.fit.types import FitData, FitParams
 
 __all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_distance", "gt_metrics",
-           "surface_distances", "rigid_align", "bone_lengths_mm"]
+           "surface_distances", "rigid_align", "bone_lengths_mm", "true_bone_lengths"]
 
 Mesh = tuple[npt.ArrayLike, npt.ArrayLike]
 
@@ -175,14 +176,82 @@ def bone_lengths_mm(heads: npt.ArrayLike, tails: npt.ArrayLike) -> np.ndarray:
     return np.linalg.norm(np.asarray(tails, float) - np.asarray(heads, float), axis=1) * 1e3
 
 
+def true_bone_lengths(params: Any, bone_names: Seq[str]) -> tuple[np.ndarray | None, str | None]:
+    """The true bone lengths (mm) of ``bone_names`` from a simulator's ``gt/params.json``.
+
+    CONTRACT.md fixes only ``shape.bone_lengths_mm``: bone name -> mm, keyed by the
+    template's names (``finger3-1.L`` or ``finger3-1``) or anatomical ones
+    (``middle_proximal``, ``pinky`` for ``little``; :func:`ahs.model.template.anatomical_name`).
+    ahs's own simulator before that also wrote a top-level ``bone_lengths_mm`` list in
+    the order of ``bone_names``, which is read too.
+
+    Returns:
+        ((B,) lengths in the order of ``bone_names``, None), or (None, why not).
+    """
+    from ahs.model.template import anatomical_name, bone_stem
+
+    if not isinstance(params, dict):
+        return None, "not a JSON object"
+    shape = params.get("shape")
+    table = shape.get("bone_lengths_mm") if isinstance(shape, dict) else None
+    if table is None and isinstance(params.get("bone_lengths_mm"), list) and isinstance(params.get("bone_names"), list):
+        table = dict(zip(params["bone_names"], params["bone_lengths_mm"]))
+    if not isinstance(table, dict):
+        return None, "no shape.bone_lengths_mm (bone name -> mm)"
+    def norm(k: object) -> str:
+        return str(k).strip().lower().replace("pinky", "little")
+
+    lookup = {norm(k): v for k, v in table.items()}
+    out = []
+    for n in bone_names:
+        for key in (norm(n), norm(bone_stem(n)), anatomical_name(n)):
+            if key in lookup:
+                v = lookup[key]
+                break
+        else:
+            return None, f"no length for bone {n} ({anatomical_name(n)}) in shape.bone_lengths_mm"
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            return None, f"bone length of {n} is not a positive number ({v!r})"
+        out.append(float(v))
+    return np.asarray(out), None
+
+
+#: The flat summary numbers of each part of :func:`gt_metrics`.
+_PART_KEYS = {
+    "posed surface": ("surface_mean_mm", "fit_to_true_mean_mm", "fit_to_true_p95_mm", "true_to_fit_mean_mm",
+                      "true_to_fit_p95_mm"),
+    "bone-length": ("bone_length_mae_mm",),
+    "rest-pose surface": ("rest_mean_mm",),
+}
+
+
+def _unavailable(out: dict[str, Any], part: str, where: Path, why: str, keys: bool = True) -> None:
+    """Record why the ``part`` metrics could not be computed (per flat key, under
+    ``"unavailable"``), and warn once."""
+    import warnings
+
+    for k in (_PART_KEYS[part] if keys else ()):
+        out.setdefault("unavailable", {})[k] = f"{where}: {why}"
+    warnings.warn(f"{where}: {why}; the {part} metrics against ground truth are left out"
+                  + (" (null)" if keys else " for those frames"), stacklevel=3)
+
+
 def gt_metrics(
     surfaces: Seq[Mesh],
     joints: tuple[npt.ArrayLike, npt.ArrayLike] | None,
     seq_path: str | Path,
     stems: Seq[str],
     rest: Mesh | None = None,
+    bone_names: Seq[str] | None = None,
 ) -> dict[str, Any]:
     """Ground-truth metrics of a fit of a simulated sequence (reads ``seq_path/gt``).
+
+    Best effort (CONTRACT.md: evaluation never costs the result): ground truth can come
+    from any simulator and only ``gt/frames/<stem>.ply`` and ``gt/rest.ply`` are
+    guaranteed.  A part that cannot be computed (a missing or unreadable mesh, a
+    ``gt/params.json`` without bone lengths this project can match) is ``None`` in the
+    flat summary, its reason is under ``"unavailable"``, and a warning names the file;
+    nothing raises for what ``gt/`` holds.
 
     Args:
         surfaces: fitted posed surfaces ``(V, F)`` per stem (camera frame, metres).
@@ -192,17 +261,20 @@ def gt_metrics(
         stems: the stems of ``surfaces``.
         rest: optional fitted rest-pose surface, compared with ``gt/rest.ply`` after a
             rigid alignment.
+        bone_names: (B,) names of the fitted bones (default ``bone0``, ...), matched
+            against the true ones by :func:`true_bone_lengths`.
     Returns:
         JSON-serialisable dict: flat summary numbers first (``surface_mean_mm``
         (symmetric), ``fit_to_true_mean_mm``, ``fit_to_true_p95_mm``,
         ``true_to_fit_mean_mm``, ``true_to_fit_p95_mm``, ``bone_length_mae_mm``,
-        ``rest_mean_mm``, each where computed), then
+        ``rest_mean_mm``; each None where it could not be computed), then
         ``surface`` {``fit_to_true``, ``true_to_fit``: {mean_mm,
         p95_mm} overall (pooled over all frames' samples), ``symmetric_mean_mm``,
         ``per_frame``: {stem: {...}}}, ``bones`` {``mean_abs_mm``, ``max_abs_mm``,
-        ``per_bone_mm``: {name: signed error fitted - true}}, optional ``rest``.
+        ``per_bone_mm``: {name: signed error fitted - true}}, optional ``rest``,
+        and ``unavailable`` ({flat key: "file: why"}) for each number left out.
     Raises:
-        InputError: no ground truth, or a stem missing from it.
+        InputError: the sequence has no ``gt/`` folder at all.
     """
     from ahs.io.ply import read_ply
 
@@ -212,15 +284,27 @@ def gt_metrics(
         raise InputError("no ground truth (gt/) in this sequence", seq_path)
     if len(surfaces) != len(stems):
         raise ValueError(f"{len(surfaces)} surfaces for {len(stems)} stems")
+    out: dict[str, Any] = {}
     per_frame: dict[str, Any] = {}
     all_ft, all_tf = [], []
+    missing = []
     for surf, stem in zip(surfaces, stems):
-        true = read_ply(gt / "frames" / f"{stem}.ply")
+        path = gt / "frames" / f"{stem}.ply"
+        try:
+            true = read_ply(path)
+        except InputError as exc:
+            missing.append((path, str(exc)))
+            continue
         ft, tf = surface_distances(surf, (true.vertices, true.faces))
         all_ft.append(ft)
         all_tf.append(tf)
         per_frame[stem] = {"fit_to_true": _stats_mm(ft), "true_to_fit": _stats_mm(tf)}
-    out: dict[str, Any] = {}
+    if missing:
+        why = missing[0][1].split(": ", 1)[-1]
+        _unavailable(out, "posed surface", missing[0][0],
+                     why + (f" (and {len(missing) - 1} more frames)" if len(missing) > 1 else ""), keys=not per_frame)
+        if per_frame:
+            out["surface_frames_missing"] = [str(m[0].stem) for m in missing]
     if per_frame:
         ft, tf = np.concatenate(all_ft), np.concatenate(all_tf)
         s_ft, s_tf = _stats_mm(ft), _stats_mm(tf)
@@ -231,31 +315,40 @@ def gt_metrics(
             "per_frame": per_frame,
         }
     if joints is not None:
+        fit_len = bone_lengths_mm(*joints)
+        names = list(bone_names) if bone_names is not None else [f"bone{b}" for b in range(len(fit_len))]
         params_path = gt / "params.json"
         try:
             params = json.loads(params_path.read_text(encoding="utf-8"))
-            true_len = np.asarray(params["bone_lengths_mm"], dtype=np.float64)
-            names = list(params.get("bone_names", [f"bone{b}" for b in range(len(true_len))]))
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputError(f"unreadable ground truth ({exc})", params_path) from None
-        fit_len = bone_lengths_mm(*joints)
-        if fit_len.shape != true_len.shape:
-            raise ValueError(f"{len(fit_len)} fitted bones, {len(true_len)} true ones")
-        err = fit_len - true_len
-        out["bones"] = {
-            "mean_abs_mm": float(np.mean(np.abs(err))),
-            "max_abs_mm": float(np.max(np.abs(err))),
-            "per_bone_mm": {n: float(e) for n, e in zip(names, err)},
-        }
+            true_len, why = true_bone_lengths(params, names)
+        except FileNotFoundError:
+            true_len, why = None, "missing"
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            true_len, why = None, f"unreadable ({type(exc).__name__}: {exc})"
+        if true_len is None:
+            _unavailable(out, "bone-length", params_path, str(why))
+        else:
+            err = fit_len - true_len
+            out["bones"] = {
+                "mean_abs_mm": float(np.mean(np.abs(err))),
+                "max_abs_mm": float(np.max(np.abs(err))),
+                "per_bone_mm": {n: float(e) for n, e in zip(names, err)},
+            }
     if rest is not None:
-        true = read_ply(gt / "rest.ply")
-        X = _align_surfaces(rest, (true.vertices, true.faces))
-        _, F = _mesh(rest)
-        ft, tf = surface_distances((X, F), (true.vertices, true.faces))
-        out["rest"] = {"aligned": "rigid", "fit_to_true": _stats_mm(ft),
-                       "true_to_fit": _stats_mm(tf)}
+        path = gt / "rest.ply"
+        try:
+            true = read_ply(path)
+        except InputError as exc:
+            _unavailable(out, "rest-pose surface", path, str(exc).split(": ", 1)[-1])
+        else:
+            X = _align_surfaces(rest, (true.vertices, true.faces))
+            _, F = _mesh(rest)
+            ft, tf = surface_distances((X, F), (true.vertices, true.faces))
+            out["rest"] = {"aligned": "rigid", "fit_to_true": _stats_mm(ft),
+                           "true_to_fit": _stats_mm(tf)}
     # Flat numeric summary first (for one-line reports), then the details.
-    flat: dict[str, Any] = {}
+    flat: dict[str, Any] = {k: None for k in ("surface_mean_mm", "fit_to_true_mean_mm", "fit_to_true_p95_mm",
+                                               "true_to_fit_mean_mm", "true_to_fit_p95_mm")}
     if "surface" in out:
         su = out["surface"]
         flat["surface_mean_mm"] = su["symmetric_mean_mm"]
@@ -263,9 +356,9 @@ def gt_metrics(
         flat["fit_to_true_p95_mm"] = su["fit_to_true"]["p95_mm"]
         flat["true_to_fit_mean_mm"] = su["true_to_fit"]["mean_mm"]
         flat["true_to_fit_p95_mm"] = su["true_to_fit"]["p95_mm"]
-    if "bones" in out:
-        flat["bone_length_mae_mm"] = out["bones"]["mean_abs_mm"]
-    if "rest" in out:
-        flat["rest_mean_mm"] = 0.5 * (out["rest"]["fit_to_true"]["mean_mm"]
-                                      + out["rest"]["true_to_fit"]["mean_mm"])
+    if joints is not None:
+        flat["bone_length_mae_mm"] = out["bones"]["mean_abs_mm"] if "bones" in out else None
+    if rest is not None:
+        flat["rest_mean_mm"] = (0.5 * (out["rest"]["fit_to_true"]["mean_mm"] + out["rest"]["true_to_fit"]["mean_mm"])
+                                if "rest" in out else None)
     return {**flat, **out}

@@ -50,7 +50,7 @@ from ahs.io.ply import read_ply, write_ply
 from ahs.model import kinematics as kin
 
 __all__ = ["FitResult", "write_fit", "read_fit", "posed_surfaces", "compute_metrics",
-           "software_versions", "strict_json", "FORMAT", "FORMAT_VERSION", "SURFACE_LEVEL"]
+           "software_versions", "strict_json", "truth_metrics", "update_result", "FORMAT", "FORMAT_VERSION", "SURFACE_LEVEL"]
 
 FORMAT = "ahs-fit"
 FORMAT_VERSION = 1
@@ -157,8 +157,9 @@ def posed_surfaces(model: Any, params: FitParams, level: int = SURFACE_LEVEL) ->
 
 
 def compute_metrics(model: Any, params: FitParams, data: FitData, level: int = SURFACE_LEVEL,
-                    seq_path: str | Path | None = None) -> dict[str, Any]:
-    """E_d2m, E_m2d (and ground-truth metrics when the sequence has ``gt/``)."""
+                    seq_path: str | Path | None = None, truth: bool = True) -> dict[str, Any]:
+    """E_d2m, E_m2d and, with ``truth`` and where the sequence has ``gt/``, the
+    ground-truth metrics (:func:`truth_metrics`) under ``"gt"``."""
     from ahs.fit import metrics as M
 
     surfaces = posed_surfaces(model, params, level)
@@ -169,13 +170,50 @@ def compute_metrics(model: Any, params: FitParams, data: FitData, level: int = S
         "per_frame": {fr.stem: {"E_d2m_mm": a, "E_m2d_px": b}
                       for fr, a, b in zip(data.frames, d2m_f, m2d_f)},
     }
-    src = Path(seq_path if seq_path is not None else data.source) if (seq_path or data.source) else None
-    if src is not None and (src / "gt").is_dir():
-        heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones),
-                                           params.kappa)
-        rest = model.surface(params.core, level)
-        out["gt"] = M.gt_metrics(surfaces, (heads.points, tails.points), src, data.stems, rest=rest)
+    if truth:
+        gt = truth_metrics(model, params, data, seq_path, level, surfaces=surfaces)
+        if gt is not None:
+            out["gt"] = gt
     return out
+
+
+def truth_metrics(model: Any, params: FitParams, data: FitData, seq_path: str | Path | None = None,
+                  level: int = SURFACE_LEVEL, surfaces: list[Mesh] | None = None) -> dict[str, Any] | None:
+    """Metrics against the sequence's ground truth (:func:`ahs.fit.metrics.gt_metrics`,
+    best effort), or None when the sequence has no ``gt/``."""
+    from ahs.fit import metrics as M
+
+    src = Path(seq_path if seq_path is not None else data.source) if (seq_path or data.source) else None
+    if src is None or not (src / "gt").is_dir():
+        return None
+    if surfaces is None:
+        surfaces = posed_surfaces(model, params, level)
+    heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), params.kappa)
+    rest = model.surface(params.core, level)
+    return M.gt_metrics(surfaces, (heads.points, tails.points), src, data.stems, rest=rest,
+                        bone_names=model.template.bone_names)
+
+
+def update_result(out: str | Path, changes: Mapping[tuple[str, ...], Any],
+                  reasons: Mapping[tuple[str, ...], str] | None = None) -> None:
+    """Set values of a written fit's ``result.json`` (atomically): ``changes`` maps key
+    paths, e.g. ``("metrics", "gt")``, to JSON-able values; non-finite numbers become
+    null with their reason under ``"nulls"``, as in :func:`write_fit`, and so do the
+    paths of ``reasons`` (path -> why the value is null)."""
+    from ahs.io.atomic import write_text
+
+    rj = Path(out) / "result.json"
+    doc = json.loads(rj.read_text(encoding="utf-8"))
+    nulls = dict(doc.get("nulls") or {})
+    for path, value in changes.items():
+        node = doc
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+        node[path[-1]] = strict_json(value, nulls, "$." + ".".join(path))
+    for path, why in (reasons or {}).items():
+        nulls["$." + ".".join(path)] = why
+    doc["nulls"] = nulls
+    write_text(rj, json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
 
 # -- writing ----------------------------------------------------------------------------------
@@ -263,7 +301,7 @@ def write_fit(
     text = json.dumps(doc, indent=2, allow_nan=False)  # fail before anything is written
     out = Path(out)
     rest_V = np.asarray(tess.W @ p.core)
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, kind="fit") as tmp:
         write_ply(tmp / "control.ply", p.core, model.template.faces, comment="rest pose control mesh")
         write_ply(tmp / "rest.ply", rest_V, tess.triangles, comment="rest pose")
         for stem, (V, F) in zip(data.stems, surfaces):

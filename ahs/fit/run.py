@@ -22,6 +22,7 @@ from ahs.errors import InputError
 from ahs.fit.correspondence import CorrespondenceConfig, CorrespondenceFitter
 from ahs.fit.init import InitConfig
 from ahs.fit.lm import print_progress
+from ahs.io.outputs import check_output
 from ahs.fit.render import RenderConfig, RenderFitter
 
 #: ``correspondence``: the paper's fit; ``render``: render-and-compare from the automatic
@@ -94,8 +95,15 @@ def run_fit(
     config: FitConfig | None = None,
     quiet: bool = False,
     start: str | Path | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Fit the hand model to a sequence and write ``out``; returns the metrics.
+
+    ``out`` follows the output policy (:func:`ahs.io.outputs.check_output`): a new or
+    empty folder, or an earlier fit replaced only with ``force``; never the sequence,
+    ``start``, or a folder holding or inside either.  The fit is written before it is
+    evaluated against ground truth (``gt/``, best effort): an evaluation that cannot
+    read the truth is a warning and nulls in ``metrics.gt``, never a lost fit.
 
     ``start`` is an earlier fit folder of the same sequence: its parameters replace
     the automatic initialisation.  With ``method="both"`` and a correspondence fit as
@@ -105,7 +113,7 @@ def run_fit(
     """
     from ahs.fit.data import prepare_data
     from ahs.fit.init import initialise
-    from ahs.fit.result import compute_metrics, write_fit
+    from ahs.fit.result import compute_metrics, update_result, write_fit
     from ahs.io.sequence import read_sequence
     from ahs.model.hand import load_hand
 
@@ -113,8 +121,7 @@ def run_fit(
         raise InputError(f"unknown method {method!r} (expected {', '.join(METHODS)})")
     cfg = config or FitConfig()
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", out)
+    check_output(out, "fit", force, inputs=(seq_path, start))
     if start is not None and not (Path(start) / "result.json").is_file():
         raise InputError("--start: not a fit folder (no result.json)", start)
     t0 = time.perf_counter()
@@ -137,6 +144,7 @@ def run_fit(
     _stage(f"initialised (scale {init.kappa[0]:.3f}) in {t2 - t1:.1f} s", quiet)
     cb = None if quiet else print_progress
     stages: dict[str, Any] = {}
+    stage_params: dict[str, Any] = {}
     timings: dict[str, float] = {"prepare_s": t1 - t0, "init_s": t2 - t1}
     params, outcome = init, first
     start_fit_s = float(first.timings.get("fit_s", 0.0)) if first is not None else 0.0
@@ -148,7 +156,8 @@ def run_fit(
         params = outcome.params
     if method == "both" and "correspondence" not in stages:
         t_m = time.perf_counter()
-        stages["correspondence"] = _stage_record(outcome, compute_metrics(model, params, data, seq_path=seq.path))
+        stages["correspondence"] = _stage_record(outcome, compute_metrics(model, params, data, truth=False))
+        stage_params = {"correspondence": params}
         timings["correspondence_metrics_s"] = time.perf_counter() - t_m
         _stage("correspondence: E_d2m {E_d2m_mm:.2f} mm, E_m2d {E_m2d_px:.2f} px".format(
             **stages["correspondence"]["metrics"]), quiet)
@@ -167,7 +176,7 @@ def run_fit(
     assert outcome is not None
     t3 = time.perf_counter()
     _stage(f"fitted in {t3 - t2:.1f} s, energy {outcome.energies.get('total', float('nan')):.4g}", quiet)
-    metrics = compute_metrics(model, outcome.params, data, seq_path=seq.path)
+    metrics = compute_metrics(model, outcome.params, data, truth=False)
     if stages:
         stages["render"] = _stage_record(outcome, metrics)
         metrics = {**metrics, "stages": stages}
@@ -181,8 +190,49 @@ def run_fit(
     )
     write_fit(out, outcome, model, data, metrics)
     _stage(f"E_d2m {metrics['E_d2m_mm']:.2f} mm, E_m2d {metrics['E_m2d_px']:.2f} px; wrote {out}", quiet)
+    changes, reasons = _evaluate(model, data, seq.path, outcome.params, stage_params, staged=bool(stages))
+    if changes:
+        update_result(out, changes, reasons)
+        metrics = {**metrics, "gt": changes[("metrics", "gt")]}
     return metrics
 
+
+def _evaluate(model: Any, data: Any, seq_path: Path, params: Any, stage_params: dict[str, Any],
+              staged: bool) -> tuple[dict[tuple[str, ...], Any], dict[tuple[str, ...], str]]:
+    """The ground-truth metrics of a written fit, and of the stages of ``both`` (the
+    final one is the render stage; ``stage_params`` holds the earlier ones fitted
+    here), as :func:`~ahs.fit.result.update_result` changes; empty without ``gt/``.
+    Best effort: a failure is one warning and a null with its reason (the second dict,
+    for ``result.json``'s ``"nulls"``), never a lost fit."""
+    import warnings
+
+    from ahs.fit.result import truth_metrics
+
+    changes: dict[tuple[str, ...], Any] = {}
+    reasons: dict[tuple[str, ...], str] = {}
+    if not (seq_path / "gt").is_dir():
+        return changes, reasons
+
+    def one(where: tuple[str, ...], p: Any) -> None:
+        try:
+            changes[where] = g = truth_metrics(model, p, data, seq_path)
+            for k, why in ((g or {}).get("unavailable") or {}).items():
+                reasons[where + (k,)] = why
+        except Exception as exc:  # noqa: BLE001 - evaluation never costs the result
+            why = " ".join(f"{type(exc).__name__}: {exc}".split())
+            warnings.warn(f"{seq_path / 'gt'}: evaluation against ground truth failed ({why}); "
+                          "metrics.gt is null", stacklevel=3)
+            changes[where], reasons[where] = None, f"evaluation against {seq_path / 'gt'} failed: {why}"
+
+    one(("metrics", "gt"), params)
+    if staged:
+        w = ("metrics", "stages", "render", "metrics", "gt")
+        changes[w] = changes[("metrics", "gt")]
+        if ("metrics", "gt") in reasons:
+            reasons[w] = reasons[("metrics", "gt")]
+    for name, p in stage_params.items():
+        one(("metrics", "stages", name, "metrics", "gt"), p)
+    return changes, reasons
 
 
 def _start_outcome(start: str | Path, method: str, data: Any, model: Any) -> tuple[Any, dict[str, Any]]:

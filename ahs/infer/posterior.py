@@ -23,6 +23,7 @@ standard deviation, mm; also stored as a vertex property ``sd_mm``).
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -111,22 +112,38 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def _truth(seq_path: Path, bone_names) -> np.ndarray | None:
+    """The true derived lengths from the sequence's ``gt/params.json`` (evaluation only;
+    best effort: a simulator's truth this project cannot read is a warning and None)."""
+    import warnings
+
+    from ahs.fit.metrics import true_bone_lengths
+
     p = seq_path / "gt" / "params.json"
     if not p.is_file():
         return None
-    gt = json.loads(p.read_text())
-    return quantities_from_lengths(np.asarray(gt["bone_lengths_mm"], dtype=np.float64), bone_names)
+    try:
+        lengths, why = true_bone_lengths(json.loads(p.read_text(encoding="utf-8")), bone_names)
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        lengths, why = None, f"unreadable ({type(exc).__name__}: {exc})"
+    if lengths is None:
+        warnings.warn(f"{p}: {why}; the posterior is not compared with the truth", stacklevel=2)
+        return None
+    return quantities_from_lengths(lengths, bone_names)
 
 
 def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(), quiet: bool = False,
-                  seq_path: str | Path | None = None) -> dict[str, Any]:
-    """Sample the shape posterior of the fit in ``fit_dir``; returns summary.json's content."""
-    from ahs.fit.data import prepare_data
+                  seq_path: str | Path | None = None, force: bool = False) -> dict[str, Any]:
+    """Sample the shape posterior of the fit in ``fit_dir``; returns summary.json's content.
+
+    ``fit_dir/posterior/`` is written as a whole, atomically, when sampling is done; an
+    earlier one is replaced only with ``force`` (:func:`ahs.io.outputs.check_output`).
+    The chain grows in ``fit_dir/.ahs-posterior.partial/chain.h5`` meanwhile, so a run
+    that is stopped resumes where it was; with ``force`` an earlier posterior's chain
+    is continued where the settings allow, else sampling starts afresh.  One sampler at
+    a time per fit (a lock); the fit must not change while it is sampled.
+    """
     from ahs.fit.result import read_fit
-    from ahs.infer.diagnostics import diagnose, posterior_samples, summary, to_inference_data, write_netcdf
-    from ahs.infer.sampler import run_sampler
-    from ahs.io.atomic import write_json
-    from ahs.model.hand import load_hand
+    from ahs.io.outputs import check_output, exclusive_lock
 
     t0 = time.perf_counter()
     try:
@@ -137,6 +154,24 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     seq = Path(seq_path) if seq_path is not None else Path(str(fit.raw.get("sequence", "")))
     if not seq.is_dir():
         raise InputError(f"the fitted sequence {seq} is not there (pass --seq)", Path(fit_dir) / "result.json")
+    out = Path(fit_dir) / "posterior"
+    check_output(out, "posterior", force, inputs=(seq,), option="the posterior folder")
+    with exclusive_lock(Path(fit_dir) / ".ahs-posterior.lock", f"the posterior of {fit_dir}"):
+        return _run_posterior(fit, seq, out, cfg, quiet, force, t0)
+
+
+def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: bool, force: bool,
+                   t0: float) -> dict[str, Any]:
+    import shutil
+
+    from ahs.fit.data import prepare_data
+    from ahs.infer.diagnostics import diagnose, posterior_samples, summary, to_inference_data, write_netcdf
+    from ahs.infer.sampler import ChainFileError, run_sampler
+    from ahs.io.atomic import atomic_dir, write_json
+    from ahs.model.hand import load_hand
+
+    result_bytes = (fit.path / "result.json").read_bytes()
+    work = fit.path / ".ahs-posterior.partial"
     dcfg = fit.config.get("data", {})
     data = prepare_data(seq, n_points=int(dcfg.get("n_points", 800)), seed=int(dcfg.get("seed", 0)))
     if data.stems != fit.stems:
@@ -158,10 +193,22 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     sd_l = np.sqrt(np.diag(cov_l))
     t2 = time.perf_counter()
     _log(f"MAP and Laplace in {t2 - t1:.1f} s; Laplace sd {np.array2string(sd_l, precision=4)}", quiet)
-    out = Path(fit_dir) / "posterior"
-    out.mkdir(parents=True, exist_ok=True)
     scfg = cfg.sampler
-    run = run_sampler(log_post, z_map, sd_l, scfg, out / "chain.h5", names=NAMES, vectorize=True)
+    work.mkdir(exist_ok=True)
+    chain = work / "chain.h5"
+    if force and not chain.exists() and (out / "chain.h5").is_file():
+        # Replacing a posterior continues its chain where the settings allow (a longer
+        # --steps adds steps); the earlier posterior stays whole until the new one is.
+        shutil.copy2(out / "chain.h5", chain)
+    try:
+        run = run_sampler(log_post, z_map, sd_l, scfg, chain, names=NAMES, vectorize=True)
+    except ChainFileError as exc:
+        if not force:
+            raise InputError(f"an interrupted sampling with other settings is waiting in {work} ({exc}); "
+                             "rerun with its settings to resume it, or with --force to start afresh",
+                             fit.path) from None
+        chain.unlink(missing_ok=True)
+        run = run_sampler(log_post, z_map, sd_l, scfg, chain, names=NAMES, vectorize=True)
     t3 = time.perf_counter()
     diag = diagnose(run, scfg.min_tau_multiple)
     for w in diag.warnings:
@@ -193,10 +240,16 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
         doc["likelihood"]["linearisation_error_at_3sd"] = lik.linearisation_error(3 * sd_l)
     doc["timings"] = {"setup_s": t1 - t0, "map_laplace_s": t2 - t1, "sampling_s": t3 - t2}
     idata = to_inference_data(run, diag, NAMES)
-    write_netcdf(idata, out / "posterior.nc")
-    _corner(q_mcmc, q_lap, truth, out / "corner.png")
-    _surface_sd(model, space, flat, cfg.surface_samples, scfg.seed, out / "surface_sd.ply", doc)
-    write_json(out / "summary.json", doc)
+    if (fit.path / "result.json").read_bytes() != result_bytes:
+        raise InputError("the fit changed while its posterior was sampled; sample it again",
+                         fit.path / "result.json")
+    with atomic_dir(out, kind="posterior") as tmp:
+        write_netcdf(idata, tmp / "posterior.nc")
+        _corner(q_mcmc, q_lap, truth, tmp / "corner.png")
+        _surface_sd(model, space, flat, cfg.surface_samples, scfg.seed, tmp / "surface_sd.ply", doc)
+        write_json(tmp / "summary.json", doc)
+        os.replace(work / "chain.h5", tmp / "chain.h5")  # last: a failure above keeps it for a resume
+    shutil.rmtree(work, ignore_errors=True)
     _log(f"{run.iterations} steps x {run.walkers} walkers, tau_max {diag.tau_max:.1f}, acceptance "
          f"{diag.acceptance_mean:.2f}; wrote {out}", quiet)
     return doc

@@ -539,7 +539,7 @@ def write_sequence(
                          f"{intrinsics.depth_unit_mm} mm ({65535 * unit_m:.3f} m)")
     q16 = q.astype(np.uint16)
     path = Path(path)
-    with atomic_dir(path) as tmp:
+    with atomic_dir(path, kind="sequence") as tmp:
         write_json(tmp / INTRINSICS, intrinsics.to_dict())
         for s, frame in zip(stems, q16):
             Image.fromarray(frame).save(tmp / f"{s}.png", format="PNG")

@@ -68,6 +68,7 @@ __all__ = [
     "load_template",
     "mirror",
     "bone_index",
+    "anatomical_name",
     "bone_stem",
     "finger_bones",
     "fingertip_bones",
@@ -307,6 +308,25 @@ def bone_stem(name: str) -> str:
         if name.endswith(suffix):
             return name[: -len(suffix)]
     return name
+
+
+_PHALANGES = ("proximal", "middle", "distal")
+_THUMB = ("metacarpal", "proximal", "distal")
+
+
+def anatomical_name(name: str) -> str:
+    """The anatomical name of a template bone: ``"finger3-1.L"`` -> ``"middle_proximal"``,
+    ``"metacarpal1"`` -> ``"index_metacarpal"``, ``"finger1-1"`` -> ``"thumb_metacarpal"``
+    (the thumb's first template bone is its metacarpal), ``"wrist"`` -> ``"wrist"``.
+    Names that are not template bones come back unchanged."""
+    stem = bone_stem(name)
+    if stem.startswith("metacarpal") and stem[10:].isdigit() and 1 <= int(stem[10:]) <= 4:
+        return f"{FINGERS[int(stem[10:])]}_metacarpal"
+    if stem.startswith("finger") and len(stem) == 9 and stem[6].isdigit() and stem[7] == "-" and stem[8].isdigit():
+        n, k = int(stem[6]), int(stem[8])
+        if 1 <= n <= 5 and 1 <= k <= 3:
+            return f"thumb_{_THUMB[k - 1]}" if n == 1 else f"{FINGERS[n - 1]}_{_PHALANGES[k - 1]}"
+    return stem
 
 
 def bone_index(t: Template, name: str) -> int:

@@ -232,12 +232,12 @@ def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = Non
     doc = _read_json(fit_dir / "result.json")
     sec = parent.section(title or f"Fit {fit_dir.name}")
     m = doc.get("metrics", {})
-    gt = m.get("gt", {})
+    gt = m.get("gt") or {}
     rows = [["E_d2m (mm)", m.get("E_d2m_mm")], ["E_m2d (px)", m.get("E_m2d_px")]]
     for k, lab in (("surface_mean_mm", "surface error, both directions (mm)"),
                    ("fit_to_true_p95_mm", "surface error fit to true, 95th pct. (mm)"),
                    ("bone_length_mae_mm", "bone-length error, mean abs. (mm)")):
-        if k in gt:
+        if gt.get(k) is not None:
             rows.append([lab, gt[k]])
     rows.append(["fit time (s)", doc.get("timings", {}).get("fit_s")])
     sec.table(["measure", "value"], rows,
@@ -424,16 +424,24 @@ def _git(args: list[str]) -> str | None:
 
 
 def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | Path, title: str | None = None,
-                 pdf: bool = False) -> Path:
+                 pdf: bool = False, force: bool = False) -> Path:
     """Write ``out/index.html`` (and ``out/report.pdf`` with ``pdf``) for the given study
-    or fit folders; returns the HTML's path.  Bad inputs fail before anything is written."""
+    or fit folders; returns the HTML's path.  Bad inputs fail before anything is written.
+
+    ``out`` is written as a whole, atomically: new or empty, or an earlier report
+    replaced only with ``force`` (:func:`ahs.io.outputs.check_output`); never an input
+    or a folder holding or inside one, except a study's own ``report/`` folder (where
+    ``ahs run`` builds it)."""
+    from ahs.io.atomic import atomic_dir
+    from ahs.io.outputs import check_output
+
     paths = [Path(p) for p in inputs]
     if not paths:
         raise InputError("no outputs to report on")
     kinds = [_classify(p) for p in paths]
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("the report folder is a file", out)
+    guarded = [p for p, k in zip(paths, kinds) if not (k == "study" and out.resolve() == (p / "report").resolve())]
+    check_output(out, "report", force, inputs=guarded)
     names = [p.name for p in paths]
     rep = Report(title or ("ahs report: " + ", ".join(names)))
     provenance = []
@@ -455,14 +463,13 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
                    f"(report built by ahs {_git(['describe', '--always', '--dirty']) or 'outside a git checkout'}).")
     for name, doc in provenance:
         prov.details(f"{name}: configuration and versions", json.dumps(doc, indent=2, sort_keys=True))
-    out.mkdir(parents=True, exist_ok=True)
-    index = out / "index.html"
-    rep.write(index)
-    if pdf:
-        from ahs.report.browser import print_pdf
+    with atomic_dir(out, kind="report") as tmp:
+        rep.write(tmp / "index.html")
+        if pdf:
+            from ahs.report.browser import print_pdf
 
-        print_pdf(index, out / "report.pdf")
-    return index
+            print_pdf(tmp / "index.html", tmp / "report.pdf")
+    return out / "index.html"
 
 
 def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = (), report: bool | None = None,
@@ -478,7 +485,8 @@ def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     summary = run_experiment(path, overrides, **kwargs)
     if summary.pop("report_wanted") if report is None else report:
         root = Path(summary["root"])
-        index = build_report([root], root / "report")
+        # The study's own report folder, rebuilt on every run of its tree.
+        index = build_report([root], root / "report", force=True)
         print(f"ahs run: {root.name}: report in {index}", file=sys.stderr, flush=True)
         summary = {**summary, "report": str(index)}
     summary.pop("report_wanted", None)

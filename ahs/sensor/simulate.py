@@ -100,12 +100,18 @@ def _log(msg: str, quiet: bool) -> None:
         print(f"ahs simulate: {msg}", file=sys.stderr, flush=True)
 
 
-def simulate_sequence(out: str | Path, spec: SimulationSpec = SimulationSpec(), quiet: bool = False) -> dict:
-    """Simulate and write a sequence (atomically).  Returns gt/params.json's content."""
+def simulate_sequence(out: str | Path, spec: SimulationSpec = SimulationSpec(), quiet: bool = False,
+                      force: bool = False) -> dict:
+    """Simulate and write a sequence (atomically).  Returns gt/params.json's content.
+
+    ``out`` must be new or empty, or an earlier simulated sequence (replaced only with
+    ``force``): :func:`ahs.io.outputs.check_output`.
+    """
+    from ahs.io.outputs import check_output
+
     spec.validate()
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", out)
+    check_output(out, "sequence", force)
     preset = load_preset(spec.sensor)
     intr = preset.intrinsics
     intr = dataclasses.replace(intr, handedness=spec.hand)
@@ -182,7 +188,10 @@ def simulate_sequence(out: str | Path, spec: SimulationSpec = SimulationSpec(), 
         "density": spec.density,
         "frame_step": spec.frame_step,
         "subject": subject,
-        "shape": shape.to_json(),
+        # CONTRACT.md: shape.bone_lengths_mm (bone name -> mm) is what any simulator's
+        # ground truth may carry; the rest is this simulator's own.
+        "shape": {**shape.to_json(), "bone_lengths_mm": {
+            n: float(v) for n, v in zip(t.bone_names, np.linalg.norm(tails0.points - heads0.points, axis=1) * 1e3)}},
         "kappa": shaped.kappa.tolist(),
         "bone_names": list(t.bone_names),
         "bone_lengths_mm": (np.linalg.norm(tails0.points - heads0.points, axis=1) * 1e3).tolist(),

@@ -37,6 +37,7 @@ from typing import Any
 from ahs.config import to_dict
 from ahs.errors import InputError
 from ahs.io.atomic import write_json
+from ahs.io.outputs import check_output, claim, is_output
 from ahs.study.config import ExperimentConfig, fit_settings, load_experiment
 
 
@@ -50,6 +51,9 @@ class Task:
         kwargs: JSON-able arguments.
         out: the file or folder whose existence means "done".
         after: keys of the tasks whose outputs this one reads.
+        kind: the kind of output folder ``out`` is (:data:`ahs.io.outputs.KINDS`): then
+            "done" means an ahs output of that kind is there, and anything else there
+            stops the study before any work (:func:`ahs.io.outputs.check_output`).
     """
 
     key: str
@@ -57,6 +61,11 @@ class Task:
     kwargs: dict[str, Any]
     out: Path
     after: tuple[str, ...] = ()
+    kind: str | None = None
+
+    def done(self) -> bool:
+        """Whether the task's output is there (complete: outputs are written atomically)."""
+        return is_output(self.out, self.kind) if self.kind is not None else self.out.exists()
 
 
 @dataclass(frozen=True)
@@ -106,34 +115,34 @@ def _prepare_worker() -> None:
     _PREPARED = True
 
 
-def task_simulate(out: str, spec: dict[str, Any]) -> str:
+def task_simulate(out: str, spec: dict[str, Any], force: bool = False) -> str:
     """Write the simulated sequence ``out``."""
     _prepare_worker()
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
-    simulate_sequence(out, SimulationSpec(**spec), quiet=True)
+    simulate_sequence(out, SimulationSpec(**spec), quiet=True, force=force)
     return out
 
 
 def task_fit(seq: str, out: str, fit: dict[str, Any], overrides: list[str],
-             method: str = "correspondence", start: str | None = None) -> str:
+             method: str = "correspondence", start: str | None = None, force: bool = False) -> str:
     """Fit ``seq`` into ``out`` (``ahs fit``), optionally starting from the fit ``start``."""
     _prepare_worker()
     from ahs.config import apply_overrides, from_dict
     from ahs.fit.run import FitConfig, run_fit
 
     cfg = from_dict(FitConfig, apply_overrides(fit, overrides), where="experiment fit")
-    run_fit(seq, out, method, cfg, quiet=True, start=start)
+    run_fit(seq, out, method, cfg, quiet=True, start=start, force=force)
     return out
 
 
-def task_sample(fit: str, sample: dict[str, Any]) -> str:
+def task_sample(fit: str, sample: dict[str, Any], force: bool = False) -> str:
     """Sample the shape posterior of ``fit`` into ``fit/posterior`` (``ahs sample``)."""
     _prepare_worker()
     from ahs.config import from_dict
     from ahs.infer.posterior import PosteriorConfig, run_posterior
 
-    run_posterior(fit, from_dict(PosteriorConfig, sample, where="experiment sample"), quiet=True)
+    run_posterior(fit, from_dict(PosteriorConfig, sample, where="experiment sample"), quiet=True, force=force)
     return fit
 
 
@@ -197,7 +206,7 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
         missing = [a for a in t.after if a not in keys]
         if missing:
             raise ValueError(f"task {t.key} needs unknown tasks {missing}")
-    done = {t.key for t in tasks if not force and t.out.exists()}
+    done = {t.key for t in tasks if not force and t.done()}
     n_total, n_reused = len(tasks), len(done)
     if n_reused:
         _log(f"{n_reused} of {n_total} tasks done earlier, reused")
@@ -262,10 +271,11 @@ def fit_name(cfg: ExperimentConfig, sid: str, variant: str | None, method: str) 
     return sid + (f"_{variant}" if variant else "") + (f"_{method}" if len(cfg.methods) > 1 else "")
 
 
-def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[Task]:
+def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path, force: bool = False) -> list[Task]:
     """Per sequence: simulate it (if simulated); fit it with every variant and method
     ("both" refines the "correspondence" fit when the study has both); sample the
-    posterior of the fits of :attr:`ExperimentConfig.sampled_methods`."""
+    posterior of the fits of :attr:`ExperimentConfig.sampled_methods`.  ``force``: the
+    tasks replace their earlier outputs (ahs's only)."""
     tasks = []
     s = cfg.simulate
     sample = dict(cfg.sample)
@@ -276,7 +286,8 @@ def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[Tas
             spec = {"subject_seed": seq.subject, "motion_seed": s.motion_seed, "frames": seq.frames,
                     "sensor": s.sensor, "hand": seq.hand, "noise": seq.noise, "background": s.background,
                     "distance": s.distance}
-            tasks.append(Task(f"simulate {seq.sid}", task_simulate, {"out": str(seq.path), "spec": spec}, seq.path))
+            tasks.append(Task(f"simulate {seq.sid}", task_simulate, {"out": str(seq.path), "spec": spec, "force": force},
+                              seq.path, kind="sequence"))
             after = (f"simulate {seq.sid}",)
         for variant in sorted(cfg.variants) or [None]:
             settings = fit_settings(cfg, variant)
@@ -294,10 +305,12 @@ def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[Tas
                     kw = {"method": m, "overrides": []}
                     dep = after
                 tasks.append(Task(f"fit {name}", task_fit,
-                                  {"seq": str(seq.path), "out": str(out), "fit": settings, **kw}, out, after=dep))
+                                  {"seq": str(seq.path), "out": str(out), "fit": settings, **kw, "force": force},
+                                  out, after=dep, kind="fit"))
                 if m in cfg.sampled_methods:
-                    tasks.append(Task(f"sample {name}", task_sample, {"fit": str(out), "sample": sample},
-                                      out / "posterior" / "summary.json", after=(f"fit {name}",)))
+                    tasks.append(Task(f"sample {name}", task_sample,
+                                      {"fit": str(out), "sample": sample, "force": force},
+                                      out / "posterior", after=(f"fit {name}",), kind="posterior"))
     return tasks
 
 
@@ -315,6 +328,16 @@ def _stale_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
             out += _stale_keys(v, new.get(k), f"{prefix}{k}.")
         return out
     return [] if old == new else [prefix.rstrip(".")]
+
+
+def _check_study_root(root: Path) -> None:
+    """A study's tree is resumed only where ahs wrote it: a non-empty folder without a
+    study marker (or with another kind's) is refused before any work."""
+    if root.is_symlink() or (root.exists() and not root.is_dir()):
+        raise InputError("the study's outputs folder is not a folder; refusing to touch it", root)
+    if root.is_dir() and any(root.iterdir()) and not is_output(root, "study"):
+        raise InputError("the study's outputs folder holds files that ahs did not write (no study marker); "
+                         "refusing to touch it (use another --outputs)", root)
 
 
 def _check_outputs_match(root: Path, resolved: dict[str, Any]) -> None:
@@ -351,19 +374,26 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     if Path(outputs).exists() and not Path(outputs).is_dir():
         raise InputError("--outputs: exists and is not a folder", outputs)
     root = Path(outputs) / (cfg.name + ("_smoke" if smoke else ""))
+    _check_study_root(root)
     resolved = to_dict(cfg)
     if not force:
         _check_outputs_match(root, resolved)
     config_dir = Path(path).resolve().parent
-    tasks = study_tasks(cfg, root, config_dir)
+    tasks = study_tasks(cfg, root, config_dir, force=force)
+    for t in tasks:
+        if t.kind is not None and (force or not t.done()):
+            # Before any work: whatever is in the way of a task and is not ahs's earlier
+            # output of that task stops the study (a done task is reused, not touched).
+            check_output(t.out, t.kind, force=True, option=t.key)
     close = None
-    if executor is None and any(force or not t.out.exists() for t in tasks):
+    if executor is None and any(force or not t.done() for t in tasks):
         # Before anything is written: an unreachable scheduler leaves no outputs.
         executor, close = make_executor(scheduler, len(tasks))
     try:
         root.mkdir(parents=True, exist_ok=True)
         write_json(root / "config.json", {"config": resolved, "source": str(path), "smoke": smoke,
                                           "overrides": list(overrides), "versions": _versions()})
+        claim(root, "study", root / "config.json")
         _log(f"{cfg.name}: {len(tasks)} tasks -> {root}")
         run_tasks(tasks, executor, force)
     finally:

@@ -23,6 +23,7 @@ import numpy as np
 
 from ahs import __version__
 from ahs.io.atomic import write_json
+from ahs.io.outputs import claim
 from ahs.study.config import ExperimentConfig, fit_settings
 
 #: The measures of a fit the comparison tables show: key -> (label, unit, where in result.json).
@@ -35,6 +36,11 @@ MEASURES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "rest_mean_mm": ("rest-pose surface error (rigidly aligned)", "mm", ("metrics", "gt", "rest_mean_mm")),
     "fit_s": ("fit time", "s", ("timings", "fit_s")),
 }
+
+
+def _write_summary(root: Path, summary: dict[str, Any]) -> None:
+    write_json(root / "summary.json", summary)
+    claim(root, "study", root / "summary.json")
 
 
 def mean_ci(values: Iterable[float | None], level: float = 0.95) -> dict[str, Any]:
@@ -136,7 +142,7 @@ def summarise_comparison(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> 
                        "frames": sorted({r["frames"] for r in rows if r["frames"]})},
         "variants": {v: fit_settings(cfg, v) for v in sorted(cfg.variants)},
     }
-    write_json(root / "summary.json", summary)
+    _write_summary(root, summary)
     return summary
 
 
@@ -154,9 +160,10 @@ def summarise_convergence(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
                      "E_d2m_mm": res["metrics"]["E_d2m_mm"], "E_m2d_px": res["metrics"]["E_m2d_px"],
                      "fit_s": res["timings"].get("fit_s")})
     fig = convergence_figure(curves, root / "convergence.png")
+    claim(root, "study", root / "convergence.png")
     summary = {"experiment": cfg.name, "kind": cfg.kind, "version": __version__, "runs": rows,
                "figure": fig.name}
-    write_json(root / "summary.json", summary)
+    _write_summary(root, summary)
     return summary
 
 
@@ -219,10 +226,11 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
             "error_sd_mm": float(np.std(err, ddof=1)) if len(err) > 1 else None,
             "median_posterior_sd_mm": float(np.median(sd)) if sd else None}
     fig = calibration_figure(coverage, root / "calibration.png")
+    claim(root, "study", root / "calibration.png")
     summary = {"experiment": cfg.name, "kind": cfg.kind, "version": __version__, "subjects": len(runs),
                "coverage_gaussian": coverage, "coverage_quantile": emp, "bias": bias, "runs": runs,
                "fits": fit_rows(cfg, root, seqs), "figure": fig.name}
-    write_json(root / "summary.json", summary)
+    _write_summary(root, summary)
     return summary
 
 

@@ -133,7 +133,8 @@ def test_gt_metrics_zero_for_the_truth_and_a_known_scale(tmp_path):
     heads = np.zeros((3, 3))
     tails = np.c_[np.zeros(3), lengths * 1e-3, np.zeros(3)]
     seq = _gt_folder(tmp_path, frames, (V, F), lengths, ["a", "b", "c"])
-    out = M.gt_metrics(list(frames.values()), (heads, tails), seq, list(frames), rest=(V, F))
+    out = M.gt_metrics(list(frames.values()), (heads, tails), seq, list(frames), rest=(V, F),
+                       bone_names=["a", "b", "c"])
     s = out["surface"]
     for k in ("fit_to_true", "true_to_fit"):
         assert s[k]["mean_mm"] < 1e-6 and s[k]["p95_mm"] < 1e-6
@@ -141,7 +142,8 @@ def test_gt_metrics_zero_for_the_truth_and_a_known_scale(tmp_path):
     # Scaled by 1.1 about each sphere's centre: the vertices are 5 mm off the truth in
     # both directions (up to the chord sag of the tessellation); bones 10 % longer.
     fitted = [((V * 1.1) + [0, 0, 0.5], F), ((V * 1.1) + [0.02, 0, 0.6], F)]
-    out = M.gt_metrics(fitted, (heads, tails * 1.1), seq, list(frames), rest=(V * 1.1 + 0.3, F))
+    out = M.gt_metrics(fitted, (heads, tails * 1.1), seq, list(frames), rest=(V * 1.1 + 0.3, F),
+                       bone_names=["a", "b", "c"])
     s = out["surface"]
     assert s["fit_to_true"]["mean_mm"] == pytest.approx(5.0, abs=0.01)
     assert 4.5 < s["true_to_fit"]["mean_mm"] <= 5.0 + 1e-6
@@ -157,8 +159,14 @@ def test_gt_metrics_zero_for_the_truth_and_a_known_scale(tmp_path):
     json.dumps(out, allow_nan=False)
     with pytest.raises(InputError, match="no ground truth"):
         M.gt_metrics(fitted, None, tmp_path, ["000", "001"])
-    with pytest.raises(InputError):
-        M.gt_metrics(fitted, None, seq, ["000", "nope"])
+    # A frame the truth lacks is left out, with a warning, not an error.
+    with pytest.warns(UserWarning, match="nope.ply"):
+        part = M.gt_metrics(fitted, None, seq, ["000", "nope"])
+    assert set(part["surface"]["per_frame"]) == {"000"} and part["surface_frames_missing"] == ["nope"]
+    # Bones the truth does not name are skipped with a warning.
+    with pytest.warns(UserWarning, match="no length for bone x"):
+        part = M.gt_metrics(fitted, (heads, tails), seq, list(frames), bone_names=["a", "b", "x"])
+    assert part["bone_length_mae_mm"] is None and "no length" in part["unavailable"]["bone_length_mae_mm"]
 
 
 def test_rest_alignment_without_shared_topology(tmp_path):
@@ -171,3 +179,20 @@ def test_rest_alignment_without_shared_topology(tmp_path):
     seq = _gt_folder(tmp_path, {}, (V, F), [1.0])
     out = M.gt_metrics([], None, seq, [], rest=(Vf @ R.T + [0.01, 0.0, 0.0], Ff))
     assert out["rest"]["fit_to_true"]["mean_mm"] < 0.5
+
+
+@pytest.mark.parametrize("params, ok", [
+    ({"shape": {"bone_lengths_mm": {"finger2-1.L": 40.0, "metacarpal1": 60.0, "thumb_distal": 25.0}}}, True),
+    ({"shape": {"bone_lengths_mm": {"index_proximal": 40.0, "index_metacarpal": 60.0, "Thumb_Distal": 25.0}}}, True),
+    ({"bone_names": ["finger2-1.L", "metacarpal1.L", "finger1-3.L"], "bone_lengths_mm": [40.0, 60.0, 25.0]}, True),
+    ({"shape": {"bone_lengths_mm": {"index_proximal": 40.0}}}, False),
+    ({"shape": {"bone_lengths_mm": {"index_proximal": 40.0, "index_metacarpal": -1, "thumb_distal": 25}}}, False),
+    ({"shape": {"bone_lengths_mm": [40.0, 60.0, 25.0]}}, False),
+    ([1, 2], False),
+])
+def test_true_bone_lengths_from_any_simulator(params, ok):
+    lengths, why = M.true_bone_lengths(params, ["finger2-1.L", "metacarpal1.L", "finger1-3.L"])
+    if ok:
+        assert why is None and lengths.tolist() == [40.0, 60.0, 25.0]
+    else:
+        assert lengths is None and why

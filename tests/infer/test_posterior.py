@@ -120,10 +120,16 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
 
     idata = az.from_netcdf(post / "posterior.nc")
     assert set(NAMES) <= set(idata.posterior.data_vars) or "theta" in idata.posterior.data_vars
-    # Asking again for the same length does no new steps.
-    rc = main(["sample", str(fit), "--steps", "150", "--walkers", "16", "--quiet"])
+    # Asking again needs --force (the posterior is replaced, never silently); for the
+    # same length it does no new steps, for a longer one it continues the chain.
+    assert main(["sample", str(fit), "--steps", "150", "--walkers", "16", "--quiet"]) == 2
+    rc = main(["sample", str(fit), "--steps", "150", "--walkers", "16", "--quiet", "--force"])
     assert rc == 0
     assert json.loads((post / "summary.json").read_text())["n_log_prob_evals"] == doc["n_log_prob_evals"]
+    rc = main(["sample", str(fit), "--steps", "180", "--walkers", "16", "--quiet", "--force"])
+    assert rc == 0
+    longer = json.loads((post / "summary.json").read_text())
+    assert longer["iterations"] == 180 and longer["n_log_prob_evals"] < 2 * doc["n_log_prob_evals"]
 
 
 def test_ahs_sample_rejects_a_folder_that_is_not_a_fit(tmp_path, capsys):

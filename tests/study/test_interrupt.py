@@ -66,7 +66,9 @@ def test_kill_9_during_a_study_and_its_sampling_then_resume(tmp_path):
     cfg = _config(tmp_path)
     root = tmp_path / "interrupt"
     corr = root / "fits" / "s3_left_correspondence" / "result.json"
-    chain = root / "fits" / "s3_left_both" / "posterior" / "chain.h5"
+    # The chain grows in the fit's work folder; posterior/ appears, whole, when it is done.
+    chain = root / "fits" / "s3_left_both" / ".ahs-posterior.partial" / "chain.h5"
+    final = root / "fits" / "s3_left_both" / "posterior" / "chain.h5"
 
     # 1. Killed after the first fit: the rerun keeps it.
     proc = _start(cfg, tmp_path)
@@ -83,6 +85,7 @@ def test_kill_9_during_a_study_and_its_sampling_then_resume(tmp_path):
     assert corr.stat().st_mtime_ns == stamp, "the finished correspondence fit was redone"
     n_killed = _iterations(chain)
     assert 200 <= n_killed < STEPS
+    assert not final.parent.exists(), "a posterior/ folder before the chain was done"
     with h5py.File(chain, "r", locking=False) as f:
         before = np.array(f["chain"]["chain"][:n_killed])
 
@@ -93,7 +96,8 @@ def test_kill_9_during_a_study_and_its_sampling_then_resume(tmp_path):
     assert "tasks done earlier, reused" in err
     assert "simulate" not in err.split("reused", 1)[1] and "fit s3_left" not in err.split("reused", 1)[1]
     assert corr.stat().st_mtime_ns == stamp
-    with h5py.File(chain, "r") as f:
+    assert not chain.parent.exists()
+    with h5py.File(final, "r") as f:
         assert int(f["chain"].attrs["iteration"]) == STEPS
         after = np.array(f["chain"]["chain"][:n_killed])
     np.testing.assert_array_equal(after, before)
