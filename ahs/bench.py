@@ -179,13 +179,18 @@ def _device(variant: str) -> str:
     return f"CPU, {os.cpu_count()} cores"
 
 
+BENCH_FORMAT = "ahs-bench"
+
+
 def write_json(result: dict[str, Any], path: str | Path | None) -> None:
-    """Write a bench result as JSON (atomically), or nothing when ``path`` is None."""
+    """Write a bench result as JSON (atomically), or nothing when ``path`` is None.
+    Whether ``path`` may be written is checked before the benchmark runs
+    (:func:`ahs.io.outputs.check_file_output`)."""
     if path is None:
         return
     from ahs.io.atomic import write_json as _w
 
-    _w(Path(path), result)
+    _w(Path(path), {"format": BENCH_FORMAT, **result})
 
 
 def main_render(args: Any) -> int:

@@ -56,9 +56,18 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="noise model: sensor (the sensor's own), none, or a preset name")
     s.add_argument("--background", default="wall", help="wall, table or none (default wall)")
     s.add_argument("--no-forearm", action="store_true", help="leave out the forearm stub")
-    s.add_argument("--density", type=int, default=3, help="limit-surface samples per patch edge (default 3)")
+    s.add_argument("--density", type=int, default=None,
+                   help="limit-surface samples per patch edge (default 3; template simulator only)")
     s.add_argument("--frame-step", type=int, default=8,
                    help="video frames (30 fps) between keyframes; stems are frame numbers (default 8)")
+    s.add_argument("--simulator", default="template", choices=("template", "reference"),
+                   help="template: the fitter's own hand model (default); reference: an independent one "
+                        "(MakeHuman's full-resolution mesh and skinning, ahs/sensor/reference_sim.py)")
+    s.add_argument("--distance", type=float, default=None,
+                   help="z of the hand's centre in metres (reference simulator only; default: 0.3 m beyond the "
+                        "sensor's near limit)")
+    s.add_argument("--image-scale", type=float, default=None,
+                   help="image size factor of the sensor preset, e.g. 0.5 for QVGA (reference simulator only; default 1)")
     s.add_argument("--force", action="store_true", help=FORCE_HELP)
 
     g = sub.add_parser("segment", help="segment the hand in every frame of a sequence and save the masks")
@@ -126,9 +135,11 @@ def _build_parser() -> argparse.ArgumentParser:
     br.add_argument("--jacobian", default="auto", choices=("auto", "explicit", "operator"),
                     help="Jacobian form timed (default auto: what the fitter uses at that resolution)")
     br.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    br.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
     bs = bsub.add_parser("sample", help="log-probability evaluations and effective samples per second")
     bs.add_argument("--steps", type=int, default=600, help="ensemble steps of the timed run (default 600)")
     bs.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    bs.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
 
     d = sub.add_parser("demo", help="the main job: experiments/quickstart.toml (simulate, fit, sample, report)")
     d.add_argument("--outputs", type=Path, default=Path("outputs"), help="outputs root (default outputs/)")
@@ -159,12 +170,33 @@ def _model_check(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    if args.simulator == "reference":
+        from ahs.sensor.reference_sim import ReferenceSpec, simulate_reference_sequence
+
+        if args.density is not None:  # the reference hand is a triangle mesh, rendered as it is
+            raise InputError("--density applies to --simulator template only (the reference hand is "
+                             "rendered as its triangle mesh, without subdivision)")
+        spec = ReferenceSpec(
+            subject_seed=args.subject_seed, motion_seed=args.motion_seed, frames=args.frames,
+            sensor=args.sensor, hand=args.hand, noise=args.noise, background=args.background,
+            distance=args.distance, frame_step=args.frame_step, forearm=not args.no_forearm,
+            image_scale=1.0 if args.image_scale is None else args.image_scale,
+        )
+        p = simulate_reference_sequence(args.out, spec, force=args.force)
+        print(f"ahs: wrote {args.out} ({args.frames} frames, {p['sensor']} {p['image_size'][0]}x"
+              f"{p['image_size'][1]}, {args.hand} hand, reference simulator, subject {args.subject_seed}: "
+              f"{p['subject']['hand_length_mm']:.0f} mm from wrist to middle fingertip)")
+        return 0
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
+    for opt, val in (("--image-scale", args.image_scale), ("--distance", args.distance)):
+        if val is not None:
+            raise InputError(f"{opt} applies to --simulator reference only")
     spec = SimulationSpec(
         subject_seed=args.subject_seed, motion_seed=args.motion_seed, frames=args.frames,
         sensor=args.sensor, hand=args.hand, noise=args.noise, background=args.background,
-        forearm=not args.no_forearm, density=args.density, frame_step=args.frame_step,
+        forearm=not args.no_forearm, density=3 if args.density is None else args.density,
+        frame_step=args.frame_step,
     )
     p = simulate_sequence(args.out, spec, force=args.force)
     print(f"ahs: wrote {args.out} ({args.frames} frames, {p['sensor']}, {args.hand} hand, "
@@ -260,6 +292,7 @@ def _bench_sample(args: argparse.Namespace) -> int:
 
     if args.steps < 50:
         raise InputError("--steps must be at least 50")
+    _check_bench_json(args)
     return main_sample(args)
 
 
@@ -268,7 +301,16 @@ def _bench_render(args: argparse.Namespace) -> int:
 
     if args.repeats < 1 or any(k < 1 for k in args.strides) or not 1 <= args.level <= 8:
         raise InputError("--repeats and --strides must be >= 1 and --level 1..8")
+    _check_bench_json(args)
     return main_render(args)
+
+
+def _check_bench_json(args: argparse.Namespace) -> None:
+    from ahs.bench import BENCH_FORMAT
+    from ahs.io.outputs import check_file_output
+
+    if args.json is not None:
+        check_file_output(args.json, BENCH_FORMAT, args.force)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001

@@ -329,3 +329,26 @@ def test_run_keeps_to_its_own_tree(tmp_path, capsys):
     assert main(["run", str(cfg), "--outputs", str(outputs)]) == 2
     one_error(capsys, "ahs did not write")
     assert snapshot(root) == before
+    # So is a report folder ahs did not write, before any work.
+    shutil.rmtree(root / "fits" / "s1_left")
+    (root / "report").mkdir()
+    (root / "report" / "draft.html").write_text("mine")
+    before = snapshot(root)
+    assert main(["run", str(cfg), "--outputs", str(outputs), "--set", "report=true"]) == 2
+    one_error(capsys, "report folder")
+    assert snapshot(root) == before
+
+
+def test_bench_json_never_overwrites_a_users_file(tmp_path, capsys):
+    mine = tmp_path / "results.json"
+    mine.write_text('{"my": "numbers"}')
+    assert main(["bench", "sample", "--steps", "50", "--json", str(mine), "--force"]) == 2
+    one_error(capsys, "not written by ahs")
+    assert mine.read_text() == '{"my": "numbers"}'
+    ours = tmp_path / "bench.json"
+    assert main(["bench", "sample", "--steps", "50", "--json", str(ours)]) == 0
+    before = ours.read_bytes()
+    assert main(["bench", "sample", "--steps", "50", "--json", str(ours)]) == 2
+    one_error(capsys, "--force")
+    assert ours.read_bytes() == before
+    assert main(["bench", "sample", "--steps", "50", "--json", str(ours), "--force"]) == 0

@@ -43,7 +43,7 @@ from pathlib import Path
 from ahs.errors import InputError
 
 __all__ = ["MARKER", "KINDS", "Marker", "read_marker", "is_output", "foreign_files", "check_output",
-           "manifest", "write_marker", "claim", "exclusive_lock"]
+           "manifest", "write_marker", "claim", "exclusive_lock", "check_file_output"]
 
 MARKER = ".ahs-output.json"
 FORMAT = "ahs-output"
@@ -230,6 +230,25 @@ def check_output(out: str | Path, kind: str, force: bool = False, inputs: Iterab
     if not force:
         raise InputError(f"{option} holds an earlier {what}; rerun with --force to replace it", out)
     return True
+
+
+def check_file_output(path: str | Path, fmt: str, force: bool = False, option: str = "--json") -> None:
+    """The output policy for a single JSON file that ahs writes (a benchmark's numbers):
+    a missing file is written; an existing one only if it is ahs's (its ``"format"`` is
+    ``fmt``) and ``force``; anything else is refused with one line."""
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        raise InputError(f"{option} exists and is not a plain file; refusing to replace it", path)
+    if not path.exists():
+        return
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        doc = None
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        raise InputError(f"{option} exists and was not written by ahs; refusing to overwrite it", path)
+    if not force:
+        raise InputError(f"{option} holds earlier results; rerun with --force to replace them", path)
 
 
 @contextlib.contextmanager

@@ -480,8 +480,16 @@ def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     returned summary gets ``"report"``, the HTML's path, when one was built."""
     import sys
 
-    from ahs.study.runner import run_experiment
+    from ahs.io.outputs import check_output
+    from ahs.study.config import load_experiment
+    from ahs.study.runner import run_experiment, study_root
 
+    if report is not False:
+        # Before any work: a report folder in the way that ahs did not write stops the run.
+        cfg = load_experiment(path, overrides, smoke=kwargs.get("smoke", False))
+        if report or cfg.report:
+            root = study_root(cfg, kwargs.get("outputs", "outputs"), kwargs.get("smoke", False))
+            check_output(root / "report", "report", force=True, option="the study's report folder")
     summary = run_experiment(path, overrides, **kwargs)
     if summary.pop("report_wanted") if report is None else report:
         root = Path(summary["root"])

@@ -330,6 +330,11 @@ def _stale_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [prefix.rstrip(".")]
 
 
+def study_root(cfg: ExperimentConfig, outputs: str | Path = "outputs", smoke: bool = False) -> Path:
+    """``outputs/<name>`` (``<name>_smoke`` for the smoke size): the study's tree."""
+    return Path(outputs) / (cfg.name + ("_smoke" if smoke else ""))
+
+
 def _check_study_root(root: Path) -> None:
     """A study's tree is resumed only where ahs wrote it: a non-empty folder without a
     study marker (or with another kind's) is refused before any work."""
@@ -373,7 +378,7 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     cfg = load_experiment(path, overrides, smoke=smoke)
     if Path(outputs).exists() and not Path(outputs).is_dir():
         raise InputError("--outputs: exists and is not a folder", outputs)
-    root = Path(outputs) / (cfg.name + ("_smoke" if smoke else ""))
+    root = study_root(cfg, outputs, smoke)
     _check_study_root(root)
     resolved = to_dict(cfg)
     if not force:
