@@ -185,7 +185,7 @@ def _simulate(args: argparse.Namespace) -> int:
         p = simulate_reference_sequence(args.out, spec, force=args.force)
         print(f"ahs: wrote {args.out} ({args.frames} frames, {p['sensor']} {p['image_size'][0]}x"
               f"{p['image_size'][1]}, {args.hand} hand, reference simulator, subject {args.subject_seed}: "
-              f"{p['subject']['hand_length_mm']:.0f} mm from wrist to middle fingertip)")
+              f"{p['subject']['wrist_to_middle_tip_mm']:.0f} mm from wrist to middle fingertip)")
         return 0
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
@@ -229,10 +229,24 @@ def _fit(args: argparse.Namespace) -> int:
     cfg = load_fit_config(args.config, args.overrides)
     m = run_fit(args.seq, args.out, args.method, cfg, quiet=args.quiet, start=args.start, force=args.force)
     line = f"ahs: wrote {args.out}: E_d2m {m['E_d2m_mm']:.2f} mm, E_m2d {m['E_m2d_px']:.2f} px"
-    gt = m.get("gt")
-    if gt:
-        line += "; against ground truth: " + ", ".join(
-            f"{k} {v:.2f}" for k, v in gt.items() if isinstance(v, (int, float)))
+    gt = m.get("gt") or {}
+
+    def mm(key: str) -> str | None:
+        v = gt.get(key)
+        return f"{v:.2f} mm" if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    parts = []
+    if mm("surface_mean_mm"):
+        parts.append(f"posed surface {mm('surface_mean_mm')}")
+    if mm("rest_mean_mm"):
+        base = f" (best-scaled template {mm('scaled_template_rest_mean_mm')})" if mm("scaled_template_rest_mean_mm") else ""
+        parts.append(f"rest model {mm('rest_mean_mm')}{base}")
+    if mm("bone_length_mae_mm"):
+        parts.append(f"bone lengths {mm('bone_length_mae_mm')} (signed {mm('bone_length_signed_mm')})")
+    if parts:
+        line += "; against ground truth: " + ", ".join(parts)
+    if gt.get("beats_scaled_template") is False:
+        line += "; the personalised model is WORSE than the best-scaled template"
     print(line)
     return 0
 
