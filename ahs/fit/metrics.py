@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence as Seq
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,8 @@ from ahs.errors import InputError
 from ahs.fit.types import FitData, FitParams
 
 __all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_distance", "gt_metrics",
-           "surface_distances", "rigid_align", "bone_lengths_mm", "true_bone_lengths"]
+           "surface_distances", "similarity_align", "align_rest", "rest_errors", "HandFrame", "bone_errors",
+           "bone_lengths_mm", "true_bone_lengths", "WRIST_MARGIN_MM"]
 
 Mesh = tuple[npt.ArrayLike, npt.ArrayLike]
 
@@ -140,35 +142,158 @@ def _stats_mm(d: np.ndarray) -> dict[str, float]:
     return {"mean_mm": float(d.mean() * 1e3), "p95_mm": float(np.percentile(d, 95.0) * 1e3)}
 
 
-def rigid_align(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Kabsch: rotation R and translation t minimising ``|R src + t - dst|`` (rows)."""
+# -- the personalised model against the truth and the do-nothing baselines ---------------------
+#: Left out of rest-pose comparisons: everything proximal of this distance (mm) beyond the
+#: wrist joint along the hand's long axis, where simulators (and the template) cut the
+#: forearm in different places and the cap or the forearm stub would dominate the error.
+WRIST_MARGIN_MM = 10.0
+
+
+@dataclass(frozen=True)
+class HandFrame:
+    """Where a rest-pose hand model has its wrist: the cut of rest-pose comparisons.
+
+    Attributes:
+        wrist: (3,) the wrist joint (metres, the model's rest frame).
+        axis: (3,) unit vector from the wrist towards the middle finger's MCP joint.
+    """
+
+    wrist: np.ndarray
+    axis: np.ndarray
+
+    def beyond(self, X: np.ndarray, margin_mm: float = WRIST_MARGIN_MM) -> np.ndarray:
+        """(N,) bool: points of X (N, 3) more than ``margin_mm`` distal of the wrist."""
+        return (np.asarray(X) - self.wrist) @ self.axis > margin_mm * 1e-3
+
+    def mapped(self, s: float, R: np.ndarray, t: np.ndarray) -> "HandFrame":
+        """The frame after ``x -> s R x + t``."""
+        return HandFrame(s * R @ self.wrist + t, R @ self.axis)
+
+    @staticmethod
+    def of_joints(heads: npt.ArrayLike, middle_mcp: int) -> "HandFrame":
+        """From rest bone heads (B, 3): the root bone's head is the wrist, ``middle_mcp``
+        the bone whose head is the middle finger's MCP joint."""
+        H = np.asarray(heads, dtype=np.float64)
+        a = H[middle_mcp] - H[0]
+        return HandFrame(H[0].copy(), a / np.linalg.norm(a))
+
+
+def similarity_align(src: np.ndarray, dst: np.ndarray, scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama (1991): s, R, t minimising ``|s R src + t - dst|^2`` over rows (s = 1
+    unless ``scale``)."""
     cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    H = (src - cs).T @ (dst - cd)
-    U, _, Vt = np.linalg.svd(H)
+    A, B = src - cs, dst - cd
+    U, S, Vt = np.linalg.svd(A.T @ B / len(src))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
-    return R, cd - R @ cs
+    s = float(np.trace(np.diag(S) @ D) / (A * A).sum(axis=1).mean()) if scale else 1.0
+    return s, R, cd - s * R @ cs
 
 
-def _align_surfaces(a: Mesh, b: Mesh, iterations: int = 30) -> np.ndarray:
-    """a's vertices rigidly aligned to b: by vertex correspondence when the meshes
-    share a topology, else by point-to-point ICP (closest points on b) from the
-    centroids."""
+def _beyond(frame: HandFrame | None, X: np.ndarray, margin_mm: float) -> np.ndarray:
+    """Points past the wrist cut; every point when there is no wrist (``frame`` None)."""
+    return np.ones(len(X), dtype=bool) if frame is None else frame.beyond(X, margin_mm)
+
+
+def align_rest(model: Mesh, frame: HandFrame | None, true: Mesh, scale: bool = False, iterations: int = 60,
+               margin_mm: float = WRIST_MARGIN_MM) -> tuple[float, np.ndarray, np.ndarray]:
+    """Rigid (or, with ``scale``, similarity) alignment ``x -> s R x + t`` of a rest-pose
+    model onto the true rest surface, by symmetric ICP with the wrist region left out.
+
+    Both surfaces are in hand frames (wrist near the origin, fingers along one axis), so
+    the ICP starts from the identity.  Each iteration pairs the model's vertices beyond
+    its wrist cut with their closest points on the truth, and the truth's vertices
+    beyond the (mapped) cut with their closest points on the mapped model, and solves
+    for the transform in closed form (:func:`similarity_align`); it stops when the
+    transform stops moving (1e-9).  Surfaces of one topology start from the transform
+    of their corresponding vertices.
+
+    Returns:
+        s, R (3, 3), t (3,) mapping the model's frame onto the truth's.
+    """
     import igl
 
-    Va, Fa = _mesh(a)
-    Vb, Fb = _mesh(b)
-    if Va.shape == Vb.shape and np.array_equal(Fa, Fb):
-        R, t = rigid_align(Va, Vb)
-        return Va @ R.T + t
-    X = Va - Va.mean(axis=0) + Vb.mean(axis=0)
+    Vm, Fm = _mesh(model)
+    Vt, Ft = _mesh(true)
+    keep = _beyond(frame, Vm, margin_mm)
+    A = Vm[keep]
+    s, R, t = 1.0, np.eye(3), np.zeros(3)
+    if Vm.shape == Vt.shape and np.array_equal(Fm, Ft):
+        # One topology (the same subdivision of one control mesh): the vertices correspond,
+        # which gives the ICP its start (and the answer, where only a motion separates them).
+        s, R, t = similarity_align(A, Vt[keep], scale)
     for _ in range(iterations):
-        C = igl.point_mesh_squared_distance(np.ascontiguousarray(X), Vb, Fb)[2]
-        R, t = rigid_align(X, np.asarray(C))
-        X = X @ R.T + t
-        if np.linalg.norm(R - np.eye(3)) < 1e-7 and np.linalg.norm(t) < 1e-8:
+        X = s * A @ R.T + t
+        C1 = np.asarray(igl.point_mesh_squared_distance(np.ascontiguousarray(X), Vt, Ft)[2])
+        Q = Vt[_beyond(None if frame is None else frame.mapped(s, R, t), Vt, margin_mm)]
+        Vmx = np.ascontiguousarray(s * Vm @ R.T + t)
+        C2 = np.asarray(igl.point_mesh_squared_distance(np.ascontiguousarray(Q), Vmx, Fm)[2])
+        back = ((C2 - t) @ R) / s  # the model-side points, in the model's own frame
+        s1, R1, t1 = similarity_align(np.vstack([A, back]), np.vstack([C1, Q]), scale)
+        moved = abs(s1 - s) + np.linalg.norm(R1 - R) + np.linalg.norm(t1 - t)
+        s, R, t = s1, R1, t1
+        if moved < 1e-9:
             break
-    return X
+    return s, R, t
+
+
+def rest_errors(model: Mesh, frame: HandFrame | None, true: Mesh, scale: bool = False,
+                margin_mm: float = WRIST_MARGIN_MM) -> dict[str, Any]:
+    """A rest-pose model against the true rest surface after :func:`align_rest`.
+
+    Returns:
+        {"model_to_true": {mean_mm, p95_mm}, "true_to_model": {...}, "mean_mm" (the
+        symmetric mean), "scale" (1 unless ``scale``), "size_mm": {"model", "true"}
+        (largest distance of the surface beyond the cut from the model's wrist joint),
+        "transform": {"s", "R", "t"}}; distances are over vertices beyond the wrist cut
+        of each surface, to the other's triangles (mm).
+    """
+    s, R, t = align_rest(model, frame, true, scale, margin_mm=margin_mm)
+    Vm, Fm = _mesh(model)
+    Vt, Ft = _mesh(true)
+    X = s * Vm @ R.T + t
+    fr = None if frame is None else frame.mapped(s, R, t)
+    a = X[_beyond(frame, Vm, margin_mm)]
+    b = Vt[_beyond(fr, Vt, margin_mm)]
+    d_mt = point_surface_distance(a, (Vt, Ft))
+    d_tm = point_surface_distance(b, (X, Fm))
+    mt, tm = _stats_mm(d_mt), _stats_mm(d_tm)
+    out = {"model_to_true": mt, "true_to_model": tm, "mean_mm": 0.5 * (mt["mean_mm"] + tm["mean_mm"]),
+           "scale": s, "transform": {"s": s, "R": R.tolist(), "t": t.tolist()}}
+    if fr is not None:
+        out["size_mm"] = {"model": float(np.linalg.norm(a - fr.wrist, axis=1).max() * 1e3),
+                          "true": float(np.linalg.norm(b - fr.wrist, axis=1).max() * 1e3)}
+    return out
+
+
+def bone_errors(fitted_mm: npt.ArrayLike, true_mm: npt.ArrayLike, names: Seq[str]) -> dict[str, Any]:
+    """Signed (fitted - true) and absolute bone-length errors, per bone and per digit.
+
+    A digit's length is the sum of its three template bones (the thumb's include its
+    metacarpal, ``finger1-1``); the palm is the mean of the four metacarpals of fingers
+    2-5.  The signed means are the finding that matters (a bias), not noise.
+
+    Returns:
+        {"mean_abs_mm", "max_abs_mm", "mean_signed_mm", "per_bone_mm" {name: signed},
+        "digits_mm" {thumb .. little, palm: signed}} (mm).
+    """
+    from ahs.model.template import FINGERS, bone_stem
+
+    fit = np.asarray(fitted_mm, dtype=np.float64)
+    true = np.asarray(true_mm, dtype=np.float64)
+    err = fit - true
+    stems = [bone_stem(n) for n in names]
+    digits: dict[str, float] = {}
+    for k, finger in enumerate(FINGERS, start=1):
+        idx = [i for i, st in enumerate(stems) if st.startswith(f"finger{k}-")]
+        if idx:
+            digits[finger] = float(err[idx].sum())
+    meta = [i for i, st in enumerate(stems) if st.startswith("metacarpal")]
+    if meta:
+        digits["palm"] = float(err[meta].mean())
+    return {"mean_abs_mm": float(np.mean(np.abs(err))), "max_abs_mm": float(np.max(np.abs(err))),
+            "mean_signed_mm": float(np.mean(err)),
+            "per_bone_mm": {n: float(e) for n, e in zip(names, err)}, "digits_mm": digits}
 
 
 def bone_lengths_mm(heads: npt.ArrayLike, tails: npt.ArrayLike) -> np.ndarray:
@@ -220,9 +345,26 @@ def true_bone_lengths(params: Any, bone_names: Seq[str]) -> tuple[np.ndarray | N
 _PART_KEYS = {
     "posed surface": ("surface_mean_mm", "fit_to_true_mean_mm", "fit_to_true_p95_mm", "true_to_fit_mean_mm",
                       "true_to_fit_p95_mm"),
-    "bone-length": ("bone_length_mae_mm",),
-    "rest-pose surface": ("rest_mean_mm",),
+    "bone-length": ("bone_length_mae_mm", "bone_length_signed_mm", "template_bone_length_mae_mm",
+                    "scaled_template_bone_length_mae_mm"),
+    "rest-pose surface": ("rest_mean_mm", "rest_p95_mm", "template_rest_mean_mm", "scaled_template_rest_mean_mm",
+                          "scaled_template_scale", "beats_template", "beats_scaled_template"),
 }
+
+
+@dataclass(frozen=True)
+class RestModel:
+    """A rest-pose hand model to score against the truth (the fit or a baseline).
+
+    Attributes:
+        surface: (V, F) rest-pose surface, metres, in the model's rest frame.
+        frame: its wrist (:class:`HandFrame`), or None for surfaces without one.
+        lengths_mm: (B,) its bone lengths, or None.
+    """
+
+    surface: Mesh
+    frame: HandFrame | None = None
+    lengths_mm: np.ndarray | None = None
 
 
 def _unavailable(out: dict[str, Any], part: str, where: Path, why: str, keys: bool = True) -> None:
@@ -243,8 +385,18 @@ def gt_metrics(
     stems: Seq[str],
     rest: Mesh | None = None,
     bone_names: Seq[str] | None = None,
+    frame: HandFrame | None = None,
+    template: RestModel | None = None,
 ) -> dict[str, Any]:
     """Ground-truth metrics of a fit of a simulated sequence (reads ``seq_path/gt``).
+
+    What the user takes away is the personalised model, so beside the posed surfaces
+    this scores the rest model (``rest`` against ``gt/rest.ply``) and the bone lengths,
+    each against the do-nothing baselines built from ``template``: the template
+    rigidly aligned, and the template with the best single scale (similarity ICP,
+    :func:`rest_errors`).  Rest-pose comparisons leave out the wrist region
+    (:data:`WRIST_MARGIN_MM` beyond each model's wrist joint, ``frame``), where
+    simulators cut the forearm differently.
 
     Best effort (CONTRACT.md: evaluation never costs the result): ground truth can come
     from any simulator and only ``gt/frames/<stem>.ply`` and ``gt/rest.ply`` are
@@ -259,20 +411,27 @@ def gt_metrics(
             pose-invariant), or None to skip the bone-length errors.
         seq_path: the sequence folder (must have ``gt/``).
         stems: the stems of ``surfaces``.
-        rest: optional fitted rest-pose surface, compared with ``gt/rest.ply`` after a
-            rigid alignment.
+        rest: optional fitted rest-pose surface, compared with ``gt/rest.ply``.
         bone_names: (B,) names of the fitted bones (default ``bone0``, ...), matched
             against the true ones by :func:`true_bone_lengths`.
+        frame: the fitted rest model's wrist (None: no wrist cut).
+        template: the unpersonalised template, for the baselines (None: none).
     Returns:
         JSON-serialisable dict: flat summary numbers first (``surface_mean_mm``
         (symmetric), ``fit_to_true_mean_mm``, ``fit_to_true_p95_mm``,
-        ``true_to_fit_mean_mm``, ``true_to_fit_p95_mm``, ``bone_length_mae_mm``,
-        ``rest_mean_mm``; each None where it could not be computed), then
-        ``surface`` {``fit_to_true``, ``true_to_fit``: {mean_mm,
-        p95_mm} overall (pooled over all frames' samples), ``symmetric_mean_mm``,
-        ``per_frame``: {stem: {...}}}, ``bones`` {``mean_abs_mm``, ``max_abs_mm``,
-        ``per_bone_mm``: {name: signed error fitted - true}}, optional ``rest``,
-        and ``unavailable`` ({flat key: "file: why"}) for each number left out.
+        ``true_to_fit_mean_mm``, ``true_to_fit_p95_mm``; ``bone_length_mae_mm``,
+        ``bone_length_signed_mm``; ``rest_mean_mm`` (symmetric), ``rest_p95_mm``;
+        with ``template`` also ``template_rest_mean_mm``,
+        ``scaled_template_rest_mean_mm``, ``scaled_template_scale``,
+        ``template_bone_length_mae_mm``, ``scaled_template_bone_length_mae_mm``, and
+        ``beats_template`` / ``beats_scaled_template`` (the fit's rest error is below
+        the baseline's); each None where it could not be computed), then ``surface``
+        {``fit_to_true``, ``true_to_fit``: {mean_mm, p95_mm} overall (pooled over all
+        frames' samples), ``symmetric_mean_mm``, ``per_frame``: {stem: {...}}},
+        ``bones`` (:func:`bone_errors`), ``rest`` (:func:`rest_errors`, with
+        ``fit_to_true`` / ``true_to_fit``), ``baselines`` {``template``,
+        ``scaled_template``: {``rest``, ``bones``}}, and ``unavailable`` ({flat key:
+        "file: why"}) for each number left out.
     Raises:
         InputError: the sequence has no ``gt/`` folder at all.
     """
@@ -314,6 +473,23 @@ def gt_metrics(
             "symmetric_mean_mm": 0.5 * (s_ft["mean_mm"] + s_tf["mean_mm"]),
             "per_frame": per_frame,
         }
+    baselines: dict[str, dict[str, Any]] = {}
+    if rest is not None:
+        path = gt / "rest.ply"
+        try:
+            true = read_ply(path)
+        except InputError as exc:
+            _unavailable(out, "rest-pose surface", path, str(exc).split(": ", 1)[-1])
+        else:
+            tm = (true.vertices, true.faces)
+            r = rest_errors(rest, frame, tm)
+            out["rest"] = {"aligned": f"rigid symmetric ICP, {WRIST_MARGIN_MM:g} mm beyond the wrist joint and on",
+                           "fit_to_true": r["model_to_true"], "true_to_fit": r["true_to_model"],
+                           **{k: r[k] for k in ("mean_mm", "size_mm", "transform") if k in r}}
+            if template is not None:
+                baselines["template"] = {"rest": rest_errors(template.surface, template.frame, tm)}
+                scaled = rest_errors(template.surface, template.frame, tm, scale=True)
+                baselines["scaled_template"] = {"scale": scaled["scale"], "rest": scaled}
     if joints is not None:
         fit_len = bone_lengths_mm(*joints)
         names = list(bone_names) if bone_names is not None else [f"bone{b}" for b in range(len(fit_len))]
@@ -328,27 +504,16 @@ def gt_metrics(
         if true_len is None:
             _unavailable(out, "bone-length", params_path, str(why))
         else:
-            err = fit_len - true_len
-            out["bones"] = {
-                "mean_abs_mm": float(np.mean(np.abs(err))),
-                "max_abs_mm": float(np.max(np.abs(err))),
-                "per_bone_mm": {n: float(e) for n, e in zip(names, err)},
-            }
-    if rest is not None:
-        path = gt / "rest.ply"
-        try:
-            true = read_ply(path)
-        except InputError as exc:
-            _unavailable(out, "rest-pose surface", path, str(exc).split(": ", 1)[-1])
-        else:
-            X = _align_surfaces(rest, (true.vertices, true.faces))
-            _, F = _mesh(rest)
-            ft, tf = surface_distances((X, F), (true.vertices, true.faces))
-            out["rest"] = {"aligned": "rigid", "fit_to_true": _stats_mm(ft),
-                           "true_to_fit": _stats_mm(tf)}
-    # Flat numeric summary first (for one-line reports), then the details.
-    flat: dict[str, Any] = {k: None for k in ("surface_mean_mm", "fit_to_true_mean_mm", "fit_to_true_p95_mm",
-                                               "true_to_fit_mean_mm", "true_to_fit_p95_mm")}
+            out["bones"] = bone_errors(fit_len, true_len, names)
+            if template is not None and template.lengths_mm is not None:
+                baselines.setdefault("template", {})["bones"] = bone_errors(template.lengths_mm, true_len, names)
+                if "scaled_template" in baselines:
+                    baselines["scaled_template"]["bones"] = bone_errors(
+                        baselines["scaled_template"]["scale"] * np.asarray(template.lengths_mm), true_len, names)
+    if baselines:
+        out["baselines"] = baselines
+    # Flat summary first (for one-line reports and study tables), then the details.
+    flat: dict[str, Any] = {k: None for k in _PART_KEYS["posed surface"]}
     if "surface" in out:
         su = out["surface"]
         flat["surface_mean_mm"] = su["symmetric_mean_mm"]
@@ -357,8 +522,21 @@ def gt_metrics(
         flat["true_to_fit_mean_mm"] = su["true_to_fit"]["mean_mm"]
         flat["true_to_fit_p95_mm"] = su["true_to_fit"]["p95_mm"]
     if joints is not None:
-        flat["bone_length_mae_mm"] = out["bones"]["mean_abs_mm"] if "bones" in out else None
+        b = out.get("bones")
+        flat["bone_length_mae_mm"] = b["mean_abs_mm"] if b else None
+        flat["bone_length_signed_mm"] = b["mean_signed_mm"] if b else None
+        if template is not None:
+            for name in ("template", "scaled_template"):
+                bb = baselines.get(name, {}).get("bones")
+                flat[f"{name}_bone_length_mae_mm"] = bb["mean_abs_mm"] if bb else None
     if rest is not None:
-        flat["rest_mean_mm"] = (0.5 * (out["rest"]["fit_to_true"]["mean_mm"] + out["rest"]["true_to_fit"]["mean_mm"])
-                                if "rest" in out else None)
+        r = out.get("rest")
+        flat["rest_mean_mm"] = r["mean_mm"] if r else None
+        flat["rest_p95_mm"] = max(r["fit_to_true"]["p95_mm"], r["true_to_fit"]["p95_mm"]) if r else None
+        if template is not None:
+            for name in ("template", "scaled_template"):
+                br = baselines.get(name, {}).get("rest")
+                flat[f"{name}_rest_mean_mm"] = br["mean_mm"] if br else None
+                flat[f"beats_{name}"] = bool(r["mean_mm"] < br["mean_mm"]) if (r and br) else None
+            flat["scaled_template_scale"] = baselines["scaled_template"]["scale"] if "scaled_template" in baselines else None
     return {**flat, **out}

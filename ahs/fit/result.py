@@ -191,7 +191,26 @@ def truth_metrics(model: Any, params: FitParams, data: FitData, seq_path: str | 
     heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), params.kappa)
     rest = model.surface(params.core, level)
     return M.gt_metrics(surfaces, (heads.points, tails.points), src, data.stems, rest=rest,
-                        bone_names=model.template.bone_names)
+                        bone_names=model.template.bone_names, frame=_hand_frame(model, heads.points),
+                        template=template_rest_model(model, level))
+
+
+def _hand_frame(model: Any, heads: np.ndarray) -> Any:
+    from ahs.fit.metrics import HandFrame
+    from ahs.model.template import bone_index
+
+    return HandFrame.of_joints(heads, bone_index(model.template, "finger3-1"))
+
+
+def template_rest_model(model: Any, level: int = SURFACE_LEVEL) -> Any:
+    """The unpersonalised template as a :class:`ahs.fit.metrics.RestModel`: the
+    do-nothing baseline every personalisation is scored against."""
+    from ahs.fit.metrics import RestModel, bone_lengths_mm
+
+    B = model.n_bones
+    heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(B), kin.identity_shape(B))
+    return RestModel(model.surface(model.template.vertices, level), _hand_frame(model, heads.points),
+                     bone_lengths_mm(heads.points, tails.points))
 
 
 def update_result(out: str | Path, changes: Mapping[tuple[str, ...], Any],

@@ -234,14 +234,23 @@ def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = Non
     m = doc.get("metrics", {})
     gt = m.get("gt") or {}
     rows = [["E_d2m (mm)", m.get("E_d2m_mm")], ["E_m2d (px)", m.get("E_m2d_px")]]
-    for k, lab in (("surface_mean_mm", "surface error, both directions (mm)"),
-                   ("fit_to_true_p95_mm", "surface error fit to true, 95th pct. (mm)"),
-                   ("bone_length_mae_mm", "bone-length error, mean abs. (mm)")):
+    for k, lab in (("surface_mean_mm", "posed surface error, both directions (mm)"),
+                   ("fit_to_true_p95_mm", "posed surface error fit to true, 95th pct. (mm)"),
+                   ("rest_mean_mm", "rest model error, both directions (mm)"),
+                   ("template_rest_mean_mm", "baseline: template's rest error (mm)"),
+                   ("scaled_template_rest_mean_mm", "baseline: best-scaled template's rest error (mm)"),
+                   ("bone_length_mae_mm", "bone-length error, mean abs. (mm)"),
+                   ("bone_length_signed_mm", "bone-length error, mean signed (mm)"),
+                   ("scaled_template_bone_length_mae_mm", "baseline: best-scaled template's bone-length error (mm)")):
         if gt.get(k) is not None:
             rows.append([lab, gt[k]])
     rows.append(["fit time (s)", doc.get("timings", {}).get("fit_s")])
     sec.table(["measure", "value"], rows,
               caption=f"{_method(doc.get('method', ''))} fit of {len(doc.get('stems', []))} frames.")
+    if gt.get("beats_scaled_template") is False:
+        sec.paragraph(f"Warning: this personalised model is further from the true hand ({gt['rest_mean_mm']:.2f} mm) "
+                      f"than the template with the best single scale ({gt['scaled_template_rest_mean_mm']:.2f} mm): "
+                      "the personalisation made the model worse than not personalising.")
     depth_comparisons(sec, fit_dir, doc)
     seq = _sequence_of(fit_dir, doc)
     mesh_renders(sec, {_method(doc.get("method", "")): fit_dir},
@@ -273,6 +282,12 @@ def comparison_sections(sec: Section, root: Path, summary: dict[str, Any]) -> No
                      [_ci(g["measures"][k]) for k in keys])
     s.table((["variant"] if multi_variant else []) + ["method", "fits"] + _measure_header(summary, keys), table,
             caption="Accuracy and time per " + ("variant and " if multi_variant else "") + "method.")
+    worse = [r["fit"] for r in rows_all if r.get("beats_scaled_template") is False]
+    judged = [r for r in rows_all if isinstance(r.get("beats_scaled_template"), bool)]
+    if judged:
+        s.paragraph(f"{len(judged) - len(worse)} of {len(judged)} personalised models are closer to the true hand "
+                    "than the template with the best single scale (the do-nothing baseline)"
+                    + (f"; worse than it: {', '.join(worse)}." if worse else "."))
     conds = summary.get("conditions", {})
     if len(conds.get("noise", [])) > 1 or len(conds.get("frames", [])) > 1:
         c = sec.section("Accuracy by condition")

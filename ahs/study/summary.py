@@ -32,8 +32,14 @@ MEASURES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "E_m2d_px": ("E_m2d (model to data)", "px", ("metrics", "E_m2d_px")),
     "surface_mean_mm": ("surface error, mean of both directions", "mm", ("metrics", "gt", "surface_mean_mm")),
     "fit_to_true_p95_mm": ("surface error, fit to true, 95th pct.", "mm", ("metrics", "gt", "fit_to_true_p95_mm")),
+    "rest_mean_mm": ("rest model error (rigidly aligned)", "mm", ("metrics", "gt", "rest_mean_mm")),
+    "scaled_template_rest_mean_mm": ("best-scaled template's rest error (baseline)", "mm",
+                                     ("metrics", "gt", "scaled_template_rest_mean_mm")),
+    "template_rest_mean_mm": ("template's rest error (baseline)", "mm", ("metrics", "gt", "template_rest_mean_mm")),
     "bone_length_mae_mm": ("bone-length error, mean absolute", "mm", ("metrics", "gt", "bone_length_mae_mm")),
-    "rest_mean_mm": ("rest-pose surface error (rigidly aligned)", "mm", ("metrics", "gt", "rest_mean_mm")),
+    "bone_length_signed_mm": ("bone-length error, mean signed", "mm", ("metrics", "gt", "bone_length_signed_mm")),
+    "scaled_template_bone_length_mae_mm": ("best-scaled template's bone-length error (baseline)", "mm",
+                                           ("metrics", "gt", "scaled_template_bone_length_mae_mm")),
     "fit_s": ("fit time", "s", ("timings", "fit_s")),
 }
 
@@ -97,6 +103,9 @@ def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[st
             "iterations": sum(1 for h in doc.get("history", []) if "energy" in h),
         }
         row.update({k: _get(doc, where) for k, (_, _, where) in MEASURES.items()})
+        # A personalisation worse than not personalising is a defect: every summary flags it.
+        beats = ((doc.get("metrics") or {}).get("gt") or {}).get("beats_scaled_template")
+        row["beats_scaled_template"] = beats if isinstance(beats, bool) else None
         post = root / "fits" / name / "posterior" / "summary.json"
         if post.is_file():
             pd = json.loads(post.read_text())
@@ -126,6 +135,7 @@ def _groups(rows: list[dict[str, Any]], by: tuple[str, ...]) -> list[dict[str, A
         g = dict(zip(by, k))
         g["n"] = len(rs)
         g["measures"] = {m: mean_ci(r[m] for r in rs) for m in MEASURES}
+        g["worse_than_scaled_template"] = sum(1 for r in rs if r.get("beats_scaled_template") is False)
         out.append(g)
     return out
 

@@ -196,3 +196,80 @@ def test_true_bone_lengths_from_any_simulator(params, ok):
         assert why is None and lengths.tolist() == [40.0, 60.0, 25.0]
     else:
         assert lengths is None and why
+
+
+# -- the personalised model against the truth and the baselines ---------------------------------
+def _template_case(tmp_path, true_rest, true_lengths):
+    from ahs.fit.result import template_rest_model
+    from ahs.model.hand import load_hand
+
+    model = load_hand("left")
+    tmpl = template_rest_model(model, level=2)
+    names = list(model.template.bone_names)
+    seq = _gt_folder(tmp_path, {}, true_rest, true_lengths, names)
+    return model, tmpl, names, seq
+
+
+def _rot(deg, axis):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.deg2rad(deg) * np.asarray(axis, float) / np.linalg.norm(axis)).as_matrix()
+
+
+def test_a_known_rigid_motion_of_the_truth_costs_nothing(tmp_path):
+    from ahs.fit.result import template_rest_model
+    from ahs.model.hand import load_hand
+
+    tmpl = template_rest_model(load_hand("left"), level=2)
+    V, F = tmpl.surface
+    R = _rot(12.0, [1, 2, 0.5])
+    true = (V @ R.T + [0.004, -0.003, 0.002], F)
+    model, tmpl, names, seq = _template_case(tmp_path, true, tmpl.lengths_mm)
+    out = M.gt_metrics([], (np.zeros((20, 3)), np.zeros((20, 3))), seq, [], rest=tmpl.surface, bone_names=names,
+                       frame=tmpl.frame, template=tmpl)
+    assert out["rest_mean_mm"] < 1e-3 and out["template_rest_mean_mm"] < 1e-3
+    assert out["scaled_template_scale"] == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(np.asarray(out["rest"]["transform"]["R"]), R, atol=1e-6)
+
+
+def test_a_known_scale_is_recovered_by_the_scaled_baseline(tmp_path):
+    from ahs.fit.result import template_rest_model
+    from ahs.model.hand import load_hand
+
+    tmpl = template_rest_model(load_hand("left"), level=2)
+    V, F = tmpl.surface
+    true = (1.08 * V @ _rot(-7.0, [0, 0, 1]).T + [0.01, 0.0, 0.0], F)
+    model, tmpl, names, seq = _template_case(tmp_path, true, 1.08 * tmpl.lengths_mm)
+    heads = np.zeros((20, 3))
+    tails = np.c_[np.zeros(20), tmpl.lengths_mm * 1e-3, np.zeros(20)]
+    out = M.gt_metrics([], (heads, tails), seq, [], rest=tmpl.surface, bone_names=names, frame=tmpl.frame,
+                       template=tmpl)
+    assert out["scaled_template_scale"] == pytest.approx(1.08, abs=1e-5)
+    assert out["scaled_template_rest_mean_mm"] < 1e-3
+    assert out["template_rest_mean_mm"] > 1.0 and out["beats_scaled_template"] is False
+    assert out["beats_template"] is False  # the "fit" here is the template itself
+    assert out["scaled_template_bone_length_mae_mm"] < 1e-4
+    # The unscaled template's bones are all 8 % short: the signed error says so.
+    assert out["bones"]["mean_signed_mm"] == pytest.approx(-0.08 * tmpl.lengths_mm.mean())
+    assert out["rest"]["size_mm"]["true"] > 1.02 * out["rest"]["size_mm"]["model"]
+
+
+def test_a_known_bone_length_change_is_recovered_per_bone_and_digit(tmp_path):
+    from ahs.fit.result import template_rest_model
+    from ahs.model import kinematics as kin
+    from ahs.model.hand import load_hand
+
+    model = load_hand("left")
+    tmpl = template_rest_model(model, level=2)
+    kappa = kin.identity_shape(model.n_bones)
+    kappa[1:] = 1.0 + 0.1 * np.sin(np.arange(model.n_bones))
+    heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kappa)
+    fitted = M.bone_lengths_mm(heads.points, tails.points)
+    _, _, names, seq = _template_case(tmp_path, tmpl.surface, tmpl.lengths_mm)
+    out = M.gt_metrics([], (heads.points, tails.points), seq, [], bone_names=names, template=tmpl)
+    expected = fitted - tmpl.lengths_mm
+    assert list(out["bones"]["per_bone_mm"].values()) == pytest.approx(expected.tolist(), abs=1e-9)
+    index = [i for i, n in enumerate(names) if n.startswith("finger2-")]
+    assert out["bones"]["digits_mm"]["index"] == pytest.approx(expected[index].sum(), abs=1e-9)
+    assert out["template_bone_length_mae_mm"] == 0.0
+    assert "rest" not in out and "rest_mean_mm" not in out  # no rest surface given: not scored
