@@ -259,6 +259,9 @@ def _run(args: argparse.Namespace) -> int:
     summary = run_and_report(args.config, args.overrides, force=args.force, smoke=args.smoke,
                              outputs=args.outputs, scheduler=args.scheduler,
                              report=False if args.no_report else None)
+    if summary.get("skipped"):
+        print(f"ahs: {summary['experiment']}: skipped ({summary['skipped']})")
+        return 0
     line = f"ahs: {summary['experiment']}: {len(summary['runs'])} runs summarised"
     if summary.get("report"):
         line += f"; report: {summary['report']}"

@@ -42,12 +42,49 @@ from ahs.fit.types import FitData, FrameData
 from ahs.io.sequence import Sequence, natural_sorted, read_sequence
 from ahs.sensor.camera import normals_from_depth, points_from_depth
 
-__all__ = ["prepare_data", "voxel_subsample", "data_subset", "keyframe_gaps", "flying_pixels", "DEFAULT_HANDEDNESS", "MIN_POINTS"]
+__all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "flying_pixels",
+           "DEFAULT_HANDEDNESS", "MIN_POINTS", "FRAME_SELECTIONS"]
 
 #: Handedness assumed when intrinsics.json says nothing.
 DEFAULT_HANDEDNESS = "left"
 #: Frames with fewer usable hand points than this are skipped.
 MIN_POINTS = 100
+#: Which frames of a sequence a fit uses (``data.frames``, :func:`select_frames`).
+FRAME_SELECTIONS = ("all", "even", "odd")
+
+
+def select_frames(seq: Sequence, frames: str = "all") -> tuple[Sequence, np.ndarray]:
+    """The frames ``frames`` of ``seq``: ``"all"``, ``"even"`` (the 1st, 3rd, ... frame
+    of the folder, positions 0, 2, ...) or ``"odd"`` (the 2nd, 4th, ...).
+
+    Positions count every frame file of the folder in frame order, those the reader
+    skipped for holding no usable depth included, so a bad frame never moves the
+    others from one half to the other; the skipped frames of the other half are left
+    out of ``Sequence.skipped`` too.
+
+    Returns:
+        the selected sequence and the indices of its frames in ``seq`` (into
+        ``seq.stems`` / ``seq.raw``).
+    Raises:
+        ValueError: an unknown selection.
+        InputError: the selection holds no usable frame.
+    """
+    import dataclasses
+
+    if frames not in FRAME_SELECTIONS:
+        raise ValueError(f"frames must be one of {', '.join(FRAME_SELECTIONS)}, got {frames!r}")
+    if frames == "all":
+        return seq, np.arange(len(seq.stems))
+    order = natural_sorted([*seq.stems, *(st for st, _ in seq.skipped)])
+    keep = {st for i, st in enumerate(order) if i % 2 == (0 if frames == "even" else 1)}
+    idx = np.array([i for i, st in enumerate(seq.stems) if st in keep], dtype=np.int64)
+    if not len(idx):
+        raise InputError(f"data.frames = {frames}: no usable {frames} frame (the sequence has {len(order)} "
+                         f"frame{'s' if len(order) != 1 else ''}, {len(seq.stems)} usable)", seq.path)
+    raw = seq.raw[idx]
+    raw.setflags(write=False)
+    return dataclasses.replace(seq, stems=tuple(seq.stems[i] for i in idx), raw=raw,
+                               skipped=tuple((st, why) for st, why in seq.skipped if st in keep)), idx
 
 
 def voxel_subsample(points: npt.ArrayLike, n: int, rng: np.random.Generator,
@@ -184,8 +221,10 @@ def prepare_data(
     masks: npt.ArrayLike | None = None,
     min_points: int = MIN_POINTS,
     max_normal_angle_deg: float = 80.0,
+    frames: str = "all",
 ) -> FitData:
-    """Segment, back-project, estimate normals and subsample every frame of a sequence.
+    """Segment, back-project, estimate normals and subsample every frame of a sequence
+    (or of the half ``frames`` selects).
 
     Args:
         seq: a :class:`~ahs.io.sequence.Sequence` or its folder.
@@ -194,6 +233,8 @@ def prepare_data(
         masks: optional (N, H, W) bool hand masks (skips segmentation).
         min_points: frames with fewer hand points with a valid normal are skipped.
         max_normal_angle_deg: depth-discontinuity threshold of the normal estimate.
+        frames: ``"all"``, ``"even"`` or ``"odd"``: the frames used
+            (:func:`select_frames`); ``masks`` are those of the whole sequence.
     Returns:
         :class:`~ahs.fit.types.FitData` with the usable frames in sequence order.
     Raises:
@@ -205,13 +246,18 @@ def prepare_data(
         raise ValueError(f"n_points must be >= 1, got {n_points}")
     intr = seq.intrinsics
     failed: dict[str, str] = {}
-    if masks is None:
-        m_all, failed = _segment(seq)
-    else:
+    if masks is not None:
         m_all = np.asarray(masks, dtype=bool)
         if m_all.shape != seq.raw.shape:
             raise InputError(f"masks have shape {m_all.shape}, the sequence {seq.raw.shape}", seq.path)
-    frames: list[FrameData] = []
+    # The selected frames only, from here on (segmented on their own: the halves of a
+    # split-half fit share nothing).
+    seq, idx = select_frames(seq, frames)
+    if masks is None:
+        m_all, failed = _segment(seq)
+    else:
+        m_all = m_all[idx]
+    kept: list[FrameData] = []
     # Why each left-out frame was left out, by stem; the reader's skipped frames
     # (no usable depth) were warned about there, the others are below.
     skipped: dict[str, str] = dict(seq.skipped)
@@ -232,7 +278,7 @@ def prepare_data(
         cand = np.flatnonzero(ok)
         sel = cand[voxel_subsample(all_pts[cand], n_points, np.random.default_rng([seed, i]))]
         nrm = nrm_img[sel]
-        frames.append(FrameData(
+        kept.append(FrameData(
             stem=stem,
             points=np.ascontiguousarray(all_pts[sel]),
             normals=np.ascontiguousarray(nrm),
@@ -241,7 +287,7 @@ def prepare_data(
             depth=depth,
         ))
     order = natural_sorted(list(skipped))
-    if not frames:
+    if not kept:
         # One error and no warnings before it: the whole sequence is unusable.
         raise InputError(_no_frame_message(seq, skipped, failed, order), seq.path)
     for stem in order:
@@ -253,7 +299,7 @@ def prepare_data(
                       f"'{DEFAULT_HANDEDNESS}' (add \"handedness\": \"left\" | \"right\")",
                       stacklevel=2)
         handedness = DEFAULT_HANDEDNESS
-    return FitData(intrinsics=intr, handedness=handedness, frames=tuple(frames),
+    return FitData(intrinsics=intr, handedness=handedness, frames=tuple(kept),
                    skipped=tuple((s, skipped[s]) for s in order), source=str(seq.path))
 
 

@@ -37,14 +37,26 @@ class DataConfig:
     Attributes:
         n_points: hand points per frame used by the fit (spatially even subsample).
         seed: seed of the subsample.
+        frames: which of the sequence's frames are fitted: ``"all"``, or ``"even"`` /
+            ``"odd"``: the 1st, 3rd, 5th, ... / the 2nd, 4th, ... frame of the folder in
+            frame order (positions 0, 2, 4, ... / 1, 3, ...; frames the reader skips
+            keep their places, so a bad frame never moves others to the other half).
+            The two halves of a sequence give two independent fits of one hand
+            (``split_half`` studies, :mod:`ahs.study`); see
+            :func:`ahs.fit.data.select_frames`.
     """
 
     n_points: int = 800
     seed: int = 0
+    frames: str = "all"
 
     def __post_init__(self) -> None:
+        from ahs.fit.data import FRAME_SELECTIONS
+
         if not 50 <= self.n_points <= 20000:
             raise ValueError(f"n_points must be between 50 and 20000, got {self.n_points}")
+        if self.frames not in FRAME_SELECTIONS:
+            raise ValueError(f"frames must be one of {', '.join(FRAME_SELECTIONS)}, got {self.frames!r}")
 
 
 @dataclass(frozen=True)
@@ -128,11 +140,12 @@ def run_fit(
     # Everything about the input is checked before the first progress line, so bad
     # input gives one line only; skipped frames are announced by the readers' warnings.
     seq = read_sequence(seq_path)
-    data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed)
+    data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed, frames=cfg.data.frames)
     model = load_hand(data.handedness, cfg.model.surface)
     t1 = time.perf_counter()
     first, record = _start_outcome(start, method, data, model) if start is not None else (None, None)
-    _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}; "
+    which = "" if cfg.data.frames == "all" else f" ({cfg.data.frames} frames only)"
+    _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}{which}; "
            f"segmented {data.n_frames} frames ({len(data.skipped)} skipped), {cfg.data.n_points} points each, "
            f"{data.handedness} hand", quiet)
     if first is not None:

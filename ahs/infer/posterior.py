@@ -173,7 +173,8 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     result_bytes = (fit.path / "result.json").read_bytes()
     work = fit.path / ".ahs-posterior.partial"
     dcfg = fit.config.get("data", {})
-    data = prepare_data(seq, n_points=int(dcfg.get("n_points", 800)), seed=int(dcfg.get("seed", 0)))
+    data = prepare_data(seq, n_points=int(dcfg.get("n_points", 800)), seed=int(dcfg.get("seed", 0)),
+                        frames=str(dcfg.get("frames", "all")))
     if data.stems != fit.stems:
         raise InputError(f"the sequence's frames {list(data.stems)} are not the fitted ones {list(fit.stems)}",
                          seq)

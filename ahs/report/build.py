@@ -9,8 +9,9 @@ rendered with Mitsuba.  The report is one HTML file with every image embedded, s
 can be mailed, committed and opened anywhere.
 
 Sections per study kind: ``comparison`` (summary table with 95 % intervals over
-subjects, accuracy by condition, timings, per-fit table, an example sequence with
-depth residuals, meshes and convergence, posteriors where sampled), ``calibration``
+subjects, per simulator where the study has both, accuracy by condition, the
+split-half agreement of ``split_half`` studies, timings, per-fit table, an example
+sequence with depth residuals, meshes and convergence, posteriors where sampled), ``calibration``
 (coverage, calibration curve, bias against posterior width, per-subject table, an
 example), ``convergence`` (energy curves); then the configs and versions.
 """
@@ -271,17 +272,29 @@ def comparison_sections(sec: Section, root: Path, summary: dict[str, Any]) -> No
     simulated = any(r.get("subject") is not None for r in rows_all)
     keys = [k for k in summary.get("measures", {}) if any(r.get(k) is not None for r in rows_all)]
     multi_variant = len({r["variant"] for r in rows_all}) > 1
+    # Older summaries have no simulator or sensor columns: one of each.
+    multi_sim = len({r.get("simulator") for r in rows_all}) > 1
+    multi_sensor = len({r.get("sensor") for r in rows_all}) > 1
     s = sec.section("Summary")
+    if summary.get("split") == "train":
+        s.paragraph("These are the study's training subjects (simulate.train_subject_seeds), kept for tuning: "
+                    "they are not the held-out subjects the study reports.")
     s.paragraph(("Mean over the study's sequences and, in brackets, the 95 % Student-t interval of the mean "
                  "over subjects" if simulated else "Mean over the sequences") +
                 ". E_d2m and E_m2d are the metrics of Tkach et al. 2016/2017 (CONTRACT.md); the surface and "
-                "bone-length errors compare with the simulator's ground truth.")
+                "bone-length errors compare with the simulator's ground truth." +
+                (" The template simulator renders the fitter's own template (its fits can be exact by "
+                 "construction); the reference simulator an independent MakeHuman hand the fitter does not "
+                 "share, so its numbers are the ones to expect on real hands." if multi_sim else ""))
     table = []
     for g in summary.get("by_method", []):
-        table.append(([g["variant"]] if multi_variant else []) + [_method(g["method"]), g["n"]] +
+        table.append(([g["variant"]] if multi_variant else []) + [_method(g["method"])] +
+                     ([g.get("simulator")] if multi_sim else []) + [g["n"]] +
                      [_ci(g["measures"][k]) for k in keys])
-    s.table((["variant"] if multi_variant else []) + ["method", "fits"] + _measure_header(summary, keys), table,
-            caption="Accuracy and time per " + ("variant and " if multi_variant else "") + "method.")
+    s.table((["variant"] if multi_variant else []) + ["method"] + (["simulator"] if multi_sim else []) +
+            ["fits"] + _measure_header(summary, keys), table,
+            caption="Accuracy and time per " + ("variant and " if multi_variant else "") + "method" +
+                    (" and simulator" if multi_sim else "") + ".")
     worse = [r["fit"] for r in rows_all if r.get("beats_scaled_template") is False]
     judged = [r for r in rows_all if isinstance(r.get("beats_scaled_template"), bool)]
     if judged:
@@ -289,34 +302,88 @@ def comparison_sections(sec: Section, root: Path, summary: dict[str, Any]) -> No
                     "than the template with the best single scale (the do-nothing baseline)"
                     + (f"; worse than it: {', '.join(worse)}." if worse else "."))
     conds = summary.get("conditions", {})
-    if len(conds.get("noise", [])) > 1 or len(conds.get("frames", [])) > 1:
+    if len(conds.get("noise", [])) > 1 or len(conds.get("frames", [])) > 1 or multi_sim or multi_sensor:
         c = sec.section("Accuracy by condition")
-        for k in [k for k in ("surface_mean_mm", "bone_length_mae_mm", "E_d2m_mm", "fit_s") if k in keys]:
+        for k in [k for k in ("rest_mean_mm", "surface_mean_mm", "bone_length_mae_mm", "E_d2m_mm", "fit_s")
+                  if k in keys]:
             groups: dict[str, dict[str, tuple[float, float, float]]] = {}
             for g in summary.get("by_condition", []):
                 mk = g["measures"][k]
                 if mk["mean"] is None:
                     continue
-                series = (f"{g['variant']}: " if multi_variant else "") + _method(g["method"])
-                groups.setdefault(series, {})[f"{g['noise']}, {g['frames']} frames"] = (mk["mean"], mk["lo"], mk["hi"])
+                series = ((f"{g['variant']}: " if multi_variant else "") + _method(g["method"])
+                          + (f" ({g.get('simulator')} simulator)" if multi_sim else ""))
+                label = (f"{g.get('sensor')}, " if multi_sensor else "") + f"{g['noise']}, {g['frames']} frames"
+                groups.setdefault(series, {})[label] = (mk["mean"], mk["lo"], mk["hi"])
             lab, unit = summary["measures"][k]["label"], summary["measures"][k]["unit"]
-            c.figure(fg.accuracy_figure(groups, ylabel=f"{lab} ({unit})", title=f"{lab} by noise and frame count"),
-                     caption=(f"{lab} ({unit}) per method for each noise level and number of frames: mean over "
-                              "subjects with its 95 % Student-t interval (error bars)."),
+            what = ("sensor, " if multi_sensor else "") + "noise and frame count"
+            c.figure(fg.accuracy_figure(groups, ylabel=f"{lab} ({unit})", title=f"{lab} by {what}"),
+                     caption=(f"{lab} ({unit}) per method" + (" and simulator" if multi_sim else "") +
+                              f" for each {what}: mean over subjects with its 95 % Student-t interval "
+                              "(error bars)."),
                      alt=f"{k} by condition")
-        trows = [([g["variant"]] if multi_variant else []) + [_method(g["method"]), g["noise"], g["frames"], g["n"]]
-                 + [_ci(g["measures"][k]) for k in keys] for g in summary.get("by_condition", [])]
-        c.table((["variant"] if multi_variant else []) + ["method", "noise", "frames", "fits"] +
+        trows = [([g["variant"]] if multi_variant else []) + [_method(g["method"])] +
+                 ([g.get("simulator")] if multi_sim else []) + ([g.get("sensor")] if multi_sensor else []) +
+                 [g["noise"], g["frames"], g["n"]] + [_ci(g["measures"][k]) for k in keys]
+                 for g in summary.get("by_condition", [])]
+        c.table((["variant"] if multi_variant else []) + ["method"] + (["simulator"] if multi_sim else []) +
+                (["sensor"] if multi_sensor else []) + ["noise", "frames", "fits"] +
                 _measure_header(summary, keys), trows,
                 caption="Accuracy and time per method and condition, mean [95 % interval over subjects].")
+    if summary.get("split_half") is not None:
+        split_half_section(sec.section("Split-half consistency"), summary)
     p = sec.section("Every fit")
-    p.table(["fit", "method"] + (["variant"] if multi_variant else []) + _measure_header(summary, keys) +
-            (["posterior sd (mm)"] if any("posterior_sd_mm" in r for r in rows_all) else []),
-            [[r["fit"], r["method"]] + ([r["variant"]] if multi_variant else []) + [r.get(k) for k in keys] +
-             ([r.get("posterior_sd_mm")] if any("posterior_sd_mm" in x for x in rows_all) else [])
+    posterior = any("posterior_sd_mm" in r for r in rows_all)
+    halves = any(r.get("half") for r in rows_all)
+    p.table(["fit", "method"] + (["variant"] if multi_variant else []) + (["simulator"] if multi_sim else []) +
+            (["sensor"] if multi_sensor else []) + (["frames fitted"] if halves else []) +
+            _measure_header(summary, keys) + (["posterior sd (mm)"] if posterior else []),
+            [[r["fit"], r["method"]] + ([r["variant"]] if multi_variant else []) +
+             ([r.get("simulator")] if multi_sim else []) + ([r.get("sensor")] if multi_sensor else []) +
+             ([f"{r.get('half') or 'all'} ({r['frames']})"] if halves else []) +
+             [r.get(k) for k in keys] + ([r.get("posterior_sd_mm")] if posterior else [])
              for r in rows_all],
             caption="Every fit of the study (posterior sd: median over the derived lengths, where sampled).")
     _example(sec, root, rows_all)
+
+
+def split_half_section(sec: Section, summary: dict[str, Any]) -> None:
+    """The split-half table: per sequence and method, how far the personalised models
+    fitted to its even and its odd frames are apart (a repeatability measure that
+    needs no ground truth), and each half's E_d2m."""
+    rows = summary.get("split_half", [])
+    sec.paragraph(
+        "Each sequence's even frames (1st, 3rd, ...) and odd frames (2nd, 4th, ...) were fitted separately. "
+        "Two fits of one hand should give one personalised model: the rest models are compared after a rigid "
+        "alignment (symmetric mean surface distance over the hand beyond the wrist), the bone lengths bone by "
+        "bone (mean and largest absolute difference). No ground truth is needed, so this measures real "
+        "sequences too; E_d2m says how well each half's model explains its own frames.")
+    if not rows:
+        sec.paragraph("No sequence has both halves fitted yet.")
+        return
+    multi_variant = len({r["variant"] for r in rows}) > 1
+    multi_sim = len({r.get("simulator") for r in rows}) > 1
+    sec.table(["sequence"] + (["variant"] if multi_variant else []) + ["method"] +
+              (["simulator"] if multi_sim else []) +
+              ["frames (even / odd)", "rest models apart (mm)", "bone lengths apart, mean (mm)",
+               "bone lengths apart, max (mm)", "bone of the max", "E_d2m even (mm)", "E_d2m odd (mm)"],
+              [[r["sequence"]] + ([r["variant"]] if multi_variant else []) + [_method(r["method"])] +
+               ([r.get("simulator")] if multi_sim else []) +
+               [f"{len(r['frames']['even'])} / {len(r['frames']['odd'])}", r["rest_distance_mm"],
+                r["bone_diff_mean_mm"], r["bone_diff_max_mm"], r["bone_diff_max_bone"], r["E_d2m_even_mm"],
+                r["E_d2m_odd_mm"]] for r in rows],
+              caption="Split-half agreement per sequence: the personalised models of the even and of the odd frames "
+                      "against each other (mm), and the E_d2m of each half's fit.")
+    groups = summary.get("split_half_groups", [])
+    if len(rows) > len(groups):
+        ms = summary.get("split_half_measures", {})
+        ks = list(ms)
+        sec.table((["variant"] if multi_variant else []) + ["method"] + (["simulator"] if multi_sim else []) +
+                  ["sequences"] + [f"{ms[k]['label']} ({ms[k]['unit']})" for k in ks],
+                  [([g["variant"]] if multi_variant else []) + [_method(g["method"])] +
+                   ([g.get("simulator")] if multi_sim else []) + [g["n"]] + [_ci(g["measures"][k]) for k in ks]
+                   for g in groups],
+                  caption="Split-half agreement per method: mean over sequences [95 % Student-t interval].")
 
 
 def _example(sec: Section, root: Path, rows: list[dict[str, Any]]) -> None:
@@ -324,7 +391,8 @@ def _example(sec: Section, root: Path, rows: list[dict[str, Any]]) -> None:
     if not rows:
         return
     first = rows[0]["sequence"]
-    fits = {(f"{r['variant']}: " if r["variant"] != "default" else "") + _method(r["method"]): root / "fits" / r["fit"]
+    fits = {(f"{r['variant']}: " if r["variant"] != "default" else "") + _method(r["method"])
+            + (f", {r['half']} frames" if r.get("half") else ""): root / "fits" / r["fit"]
             for r in rows if r["sequence"] == first}
     ex = sec.section(f"Example: sequence {first}")
     ex.paragraph(f"The fits of sequence {first} in detail; every other sequence has the same outputs under "

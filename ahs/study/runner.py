@@ -15,11 +15,15 @@ Output layout::
 
     outputs/<name>/
       config.json            the resolved config, its source and the versions
-      sequences/<seq>/        simulated sequences (CONTRACT.md layout, with gt/)
-      fits/<fit>/             one fit each (CONTRACT.md), <fit> = <seq>[_<variant>][_<method>]
+      sequences/<seq>/        simulated sequences (CONTRACT.md layout, with gt/), named by
+                              :meth:`~ahs.study.config.SimulateSection.sequence_id`
+      fits/<fit>/             one fit each (CONTRACT.md), <fit> = <seq>[_<variant>][_<half>][_<method>]
       fits/<fit>/posterior/   shape posteriors (``ahs sample``), where sampled
       summary.json, *.png     the study's summary
       report/index.html       the report (``ahs run`` builds it with ``ahs report``)
+
+The training split of a study (``--set simulate.split=train``) goes to
+``outputs/<name>_train/``, never beside the reported subjects.
 """
 
 from __future__ import annotations
@@ -38,7 +42,13 @@ from ahs.config import to_dict
 from ahs.errors import InputError
 from ahs.io.atomic import write_json
 from ahs.io.outputs import check_output, claim, is_output
-from ahs.study.config import ExperimentConfig, fit_settings, load_experiment
+from ahs.study.config import (
+    ExperimentConfig,
+    fit_settings,
+    load_experiment,
+    missing_sequence_folders,
+    sequences_in_folder,
+)
 
 
 @dataclass(frozen=True)
@@ -76,7 +86,8 @@ class SequenceSpec:
         sid: its name in the study (folder name under ``sequences/`` for simulated ones).
         path: the sequence folder.
         subject: the simulator's subject seed (None for real sequences).
-        hand, noise, frames: the simulated conditions (None for real sequences).
+        hand, noise, frames, sensor: the simulated conditions (None for real sequences).
+        simulator: "template" or "reference" (None for real sequences).
     """
 
     sid: str
@@ -85,6 +96,8 @@ class SequenceSpec:
     hand: str | None = None
     noise: str | None = None
     frames: int | None = None
+    simulator: str | None = None
+    sensor: str | None = None
 
 
 def _log(msg: str) -> None:
@@ -115,12 +128,21 @@ def _prepare_worker() -> None:
     _PREPARED = True
 
 
-def task_simulate(out: str, spec: dict[str, Any], force: bool = False) -> str:
-    """Write the simulated sequence ``out``."""
+def task_simulate(out: str, spec: dict[str, Any], force: bool = False, simulator: str = "template") -> str:
+    """Write the simulated sequence ``out`` (``ahs simulate --simulator SIMULATOR``):
+    ``spec`` is the keyword arguments of :class:`~ahs.sensor.simulate.SimulationSpec`
+    (``template``) or :class:`~ahs.sensor.reference_sim.ReferenceSpec` (``reference``)."""
     _prepare_worker()
-    from ahs.sensor.simulate import SimulationSpec, simulate_sequence
+    if simulator == "reference":
+        from ahs.sensor.reference_sim import ReferenceSpec, simulate_reference_sequence
 
-    simulate_sequence(out, SimulationSpec(**spec), quiet=True, force=force)
+        simulate_reference_sequence(out, ReferenceSpec(**spec), quiet=True, force=force)
+    elif simulator == "template":
+        from ahs.sensor.simulate import SimulationSpec, simulate_sequence
+
+        simulate_sequence(out, SimulationSpec(**spec), quiet=True, force=force)
+    else:
+        raise InputError(f"unknown simulator {simulator!r} (expected template, reference)")
     return out
 
 
@@ -251,31 +273,42 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
 
 # -- the tasks of a study ------------------------------------------------------------------
 def study_sequences(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list[SequenceSpec]:
-    """The study's sequences: the real ``sequences`` or the simulated grid."""
-    if cfg.sequences:
-        return [SequenceSpec(Path(s).name, (config_dir / s).resolve()) for s in cfg.sequences]
+    """The study's sequences: the real ``sequences`` and those found in ``sequences_in``
+    (absent folders give none), or the simulated grid of the split being run."""
+    if cfg.real:
+        paths = [(config_dir / q).resolve() for q in cfg.sequences]
+        for folder in cfg.sequences_in:
+            paths += [q.resolve() for q in sequences_in_folder(config_dir / folder)]
+        out = [SequenceSpec(q.name, q) for q in paths]
+        names = [q.sid for q in out]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise InputError(f"two sequences are called {twice[0]} (the study names sequences by their folder); "
+                             "rename one")
+        return out
     s = cfg.simulate
     out = []
-    for seed in s.subject_seeds:
-        for hand in s.hands:
-            for noise in s.noises or (s.noise,):
-                for frames in s.frame_counts or (s.frames,):
-                    sid = f"s{seed}_{hand}" + (f"_{noise}" if s.noises else "") + \
-                        (f"_f{frames}" if s.frame_counts else "")
-                    out.append(SequenceSpec(sid, root / "sequences" / sid, seed, hand, noise, frames))
+    for cond in s.grid():
+        sid = s.sequence_id(cond)
+        out.append(SequenceSpec(sid, root / "sequences" / sid, cond["subject"], cond["hand"], cond["noise"],
+                                cond["frames"], cond["simulator"], cond["sensor"]))
     return out
 
 
-def fit_name(cfg: ExperimentConfig, sid: str, variant: str | None, method: str) -> str:
-    """``<seq>[_<variant>][_<method>]``: suffixes only where the study has several."""
-    return sid + (f"_{variant}" if variant else "") + (f"_{method}" if len(cfg.methods) > 1 else "")
+def fit_name(cfg: ExperimentConfig, sid: str, variant: str | None, method: str, half: str | None = None) -> str:
+    """``<seq>[_<variant>][_<half>][_<method>]``: suffixes only where the study has several
+    (``half`` is "even" or "odd" in a ``split_half`` study)."""
+    return (sid + (f"_{variant}" if variant else "") + (f"_{half}" if half else "")
+            + (f"_{method}" if len(cfg.methods) > 1 else ""))
 
 
 def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path, force: bool = False) -> list[Task]:
-    """Per sequence: simulate it (if simulated); fit it with every variant and method
-    ("both" refines the "correspondence" fit when the study has both); sample the
-    posterior of the fits of :attr:`ExperimentConfig.sampled_methods`.  ``force``: the
-    tasks replace their earlier outputs (ahs's only)."""
+    """Per sequence: simulate it (if simulated, with its simulator); fit it with every
+    variant and method, and in a ``split_half`` study each half of its frames separately
+    ("both" refines the "correspondence" fit of the same variant and half when the study
+    has both); sample the posterior of the fits of
+    :attr:`ExperimentConfig.sampled_methods`.  ``force``: the tasks replace their earlier
+    outputs (ahs's only)."""
     tasks = []
     s = cfg.simulate
     sample = dict(cfg.sample)
@@ -283,40 +316,43 @@ def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path, force: bool
     for seq in study_sequences(cfg, root, config_dir):
         after: tuple[str, ...] = ()
         if seq.subject is not None:
-            spec = {"subject_seed": seq.subject, "motion_seed": s.motion_seed, "frames": seq.frames,
-                    "sensor": s.sensor, "hand": seq.hand, "noise": seq.noise, "background": s.background,
-                    "distance": s.distance}
-            tasks.append(Task(f"simulate {seq.sid}", task_simulate, {"out": str(seq.path), "spec": spec, "force": force},
+            cond = {"subject": seq.subject, "hand": seq.hand, "noise": seq.noise, "frames": seq.frames,
+                    "sensor": seq.sensor, "simulator": seq.simulator}
+            tasks.append(Task(f"simulate {seq.sid}", task_simulate,
+                              {"out": str(seq.path), "spec": s.spec(cond), "force": force,
+                               "simulator": seq.simulator},
                               seq.path, kind="sequence"))
             after = (f"simulate {seq.sid}",)
         for variant in sorted(cfg.variants) or [None]:
-            settings = fit_settings(cfg, variant)
-            for m in cfg.methods:
-                name = fit_name(cfg, seq.sid, variant, m)
-                out = root / "fits" / name
-                if cfg.kind == "convergence":
-                    kw = {"method": "correspondence", "overrides": [f'correspondence.method="{m}"']}
-                    dep = after
-                elif m == "both" and "correspondence" in cfg.methods:
-                    corr = fit_name(cfg, seq.sid, variant, "correspondence")
-                    kw = {"method": "both", "overrides": [], "start": str(root / "fits" / corr)}
-                    dep = after + (f"fit {corr}",)
-                else:
-                    kw = {"method": m, "overrides": []}
-                    dep = after
-                tasks.append(Task(f"fit {name}", task_fit,
-                                  {"seq": str(seq.path), "out": str(out), "fit": settings, **kw, "force": force},
-                                  out, after=dep, kind="fit"))
-                if m in cfg.sampled_methods:
-                    tasks.append(Task(f"sample {name}", task_sample,
-                                      {"fit": str(out), "sample": sample, "force": force},
-                                      out / "posterior", after=(f"fit {name}",), kind="posterior"))
+            for half in cfg.halves:
+                settings = fit_settings(cfg, variant, half)
+                for m in cfg.methods:
+                    name = fit_name(cfg, seq.sid, variant, m, half)
+                    out = root / "fits" / name
+                    if cfg.kind == "convergence":
+                        kw = {"method": "correspondence", "overrides": [f'correspondence.method="{m}"']}
+                        dep = after
+                    elif m == "both" and "correspondence" in cfg.methods:
+                        corr = fit_name(cfg, seq.sid, variant, "correspondence", half)
+                        kw = {"method": "both", "overrides": [], "start": str(root / "fits" / corr)}
+                        dep = after + (f"fit {corr}",)
+                    else:
+                        kw = {"method": m, "overrides": []}
+                        dep = after
+                    tasks.append(Task(f"fit {name}", task_fit,
+                                      {"seq": str(seq.path), "out": str(out), "fit": settings, **kw, "force": force},
+                                      out, after=dep, kind="fit"))
+                    if m in cfg.sampled_methods:
+                        tasks.append(Task(f"sample {name}", task_sample,
+                                          {"fit": str(out), "sample": sample, "force": force},
+                                          out / "posterior", after=(f"fit {name}",), kind="posterior"))
     return tasks
 
 
 # -- running a study ---------------------------------------------------------------------------
 #: Config keys whose change makes earlier task outputs stale.
-_TASK_KEYS = ("kind", "methods", "simulate", "sequences", "variants", "fit", "sample", "sample_methods")
+_TASK_KEYS = ("kind", "methods", "simulate", "sequences", "sequences_in", "split_half", "variants", "fit", "sample",
+              "sample_methods")
 
 
 def _stale_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -331,8 +367,10 @@ def _stale_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
 
 
 def study_root(cfg: ExperimentConfig, outputs: str | Path = "outputs", smoke: bool = False) -> Path:
-    """``outputs/<name>`` (``<name>_smoke`` for the smoke size): the study's tree."""
-    return Path(outputs) / (cfg.name + ("_smoke" if smoke else ""))
+    """``outputs/<name>``: the study's tree; ``<name>_train`` for the training split
+    (``simulate.split = "train"``), and ``_smoke`` after either for the smoke size."""
+    train = not cfg.real and cfg.simulate.split == "train"
+    return Path(outputs) / (cfg.name + ("_train" if train else "") + ("_smoke" if smoke else ""))
 
 
 def _check_study_root(root: Path) -> None:
@@ -373,6 +411,10 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
         executor: run the tasks here (tests); else :func:`make_executor` (``scheduler``).
         scheduler: address of a Dask distributed scheduler; None: local processes.
 
+    A study of given sequences that finds none (its ``sequences_in`` folders are not
+    there) is skipped: one line says why, nothing is written, and the returned summary
+    has no runs and a ``"skipped"`` reason.
+
     The report is built downstream, by :func:`ahs.report.build.run_and_report`.
     """
     cfg = load_experiment(path, overrides, smoke=smoke)
@@ -384,6 +426,17 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     if not force:
         _check_outputs_match(root, resolved)
     config_dir = Path(path).resolve().parent
+    missing = missing_sequence_folders(cfg, config_dir)
+    for folder in missing:
+        _log(f"{cfg.name}: skipping sequences_in {folder}: not there (resolved to "
+             f"{(config_dir / folder).resolve()})")
+    seqs = study_sequences(cfg, root, config_dir)
+    if not seqs:
+        why = (f"no sequences: {', '.join(missing)} not there (the real frames are not beside this checkout)"
+               if missing else "no sequences")
+        _log(f"{cfg.name}: skipped, {why}; nothing written")
+        return {"experiment": cfg.name, "kind": cfg.kind, "runs": [], "skipped": why, "root": str(root),
+                "report_wanted": False}
     tasks = study_tasks(cfg, root, config_dir, force=force)
     for t in tasks:
         if t.kind is not None and (force or not t.done()):
@@ -406,7 +459,7 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
             close()
     from ahs.study.summary import SUMMARIES
 
-    summary = SUMMARIES[cfg.kind](cfg, root, study_sequences(cfg, root, config_dir))
+    summary = SUMMARIES[cfg.kind](cfg, root, seqs)
     _log(f"{cfg.name}: summary in {root / 'summary.json'}")
     return {**summary, "root": str(root), "report_wanted": cfg.report}
 

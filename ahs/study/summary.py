@@ -3,9 +3,12 @@
 One function per study kind (:data:`SUMMARIES`), each reading the fits'
 ``result.json`` and posteriors' ``summary.json`` that the runner's tasks wrote:
 
-* ``comparison``: one row per fit (sequence, conditions, variant, method, E_d2m,
-  E_m2d, errors against ground truth, time) and, per variant x method x condition,
-  the mean of each measure with its 95 % Student-t interval over subjects.
+* ``comparison``: one row per fit (sequence, conditions, simulator, sensor, variant,
+  method, E_d2m, E_m2d, errors against ground truth, time) and, per variant x method x
+  simulator (x sensor x noise x frame count), the mean of each measure with its 95 %
+  Student-t interval over subjects; for a ``split_half`` study also, per sequence, how
+  far the personalised models of its even and odd frames are apart
+  (:func:`split_half_rows`).
 * ``calibration``: coverage of the true digit and metacarpal lengths by the shape
   posterior's central intervals (MCMC and Laplace), and a calibration curve.
 * ``convergence``: energy against LM iteration and time, per correspondence solver.
@@ -79,26 +82,33 @@ def _get(doc: dict[str, Any], path: tuple[str, ...]) -> float | None:
 
 
 def finished_fits(cfg: ExperimentConfig, root: Path, seqs: list[Any],
-                  methods: Iterable[str] | None = None) -> Iterator[tuple[Any, str | None, str, str, dict]]:
-    """(sequence, variant, method, fit name, result.json) of every finished fit, in task order."""
+                  methods: Iterable[str] | None = None, halves: bool = False) -> Iterator[tuple]:
+    """(sequence, variant, method, fit name, result.json) of every finished fit, in task
+    order; with ``halves``, (sequence, variant, half, method, fit name, result.json)
+    (``half`` is None outside ``split_half`` studies)."""
     from ahs.study.runner import fit_name
 
     for seq in seqs:
         for variant in sorted(cfg.variants) or [None]:
-            for m in cfg.methods if methods is None else methods:
-                name = fit_name(cfg, seq.sid, variant, m)
-                rj = root / "fits" / name / "result.json"
-                if rj.is_file():
-                    yield seq, variant, m, name, json.loads(rj.read_text())
+            for half in cfg.halves:
+                for m in cfg.methods if methods is None else methods:
+                    name = fit_name(cfg, seq.sid, variant, m, half)
+                    rj = root / "fits" / name / "result.json"
+                    if rj.is_file():
+                        doc = json.loads(rj.read_text())
+                        yield (seq, variant, half, m, name, doc) if halves else (seq, variant, m, name, doc)
 
 
 def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[str, Any]]:
-    """One row per finished fit of the study, with its sequence's conditions."""
+    """One row per finished fit of the study, with its sequence's conditions (``frames``:
+    the frames fitted, which for a half of a ``split_half`` study is that half's)."""
     rows = []
-    for seq, variant, m, name, doc in finished_fits(cfg, root, seqs):
+    for seq, variant, half, m, name, doc in finished_fits(cfg, root, seqs, halves=True):
+        n_fitted = len(doc.get("stems", []))
         row: dict[str, Any] = {
-            "fit": name, "sequence": seq.sid, "subject": seq.subject, "hand": seq.hand,
-            "noise": seq.noise, "frames": seq.frames if seq.frames is not None else len(doc.get("stems", [])),
+            "fit": name, "sequence": seq.sid, "subject": seq.subject, "hand": seq.hand or doc.get("handedness"),
+            "noise": seq.noise, "frames": seq.frames if seq.frames is not None and half is None else n_fitted,
+            "simulator": seq.simulator, "sensor": seq.sensor, "half": half,
             "variant": variant or "default", "method": m,
             "iterations": sum(1 for h in doc.get("history", []) if "energy" in h),
         }
@@ -141,19 +151,129 @@ def _groups(rows: list[dict[str, Any]], by: tuple[str, ...]) -> list[dict[str, A
 
 
 def summarise_comparison(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:
-    """Accuracy and time per variant x method, overall and per condition."""
+    """Accuracy and time per variant x method x simulator, overall and per condition
+    (sensor, noise, frame count); for a ``split_half`` study, the agreement of the
+    halves (``split_half``: one row per sequence x variant x method, and
+    ``split_half_groups``: their means per variant x method x simulator)."""
     rows = fit_rows(cfg, root, seqs)
+    simulators = [v for v in cfg.simulate.simulators if any(r["simulator"] == v for r in rows)]
     summary = {
         "experiment": cfg.name, "kind": cfg.kind, "version": __version__, "runs": rows,
+        "split": None if cfg.real else cfg.simulate.split,
         "measures": {k: {"label": lab, "unit": u} for k, (lab, u, _) in MEASURES.items()},
-        "by_method": _groups(rows, ("variant", "method")),
-        "by_condition": _groups(rows, ("variant", "method", "noise", "frames")),
+        "by_method": _groups(rows, ("variant", "method", "simulator")),
+        "by_condition": _groups(rows, ("variant", "method", "simulator", "sensor", "noise", "frames")),
         "conditions": {"noise": sorted({r["noise"] for r in rows if r["noise"]}),
-                       "frames": sorted({r["frames"] for r in rows if r["frames"]})},
+                       "frames": sorted({r["frames"] for r in rows if r["frames"]}),
+                       "sensor": sorted({r["sensor"] for r in rows if r["sensor"]}),
+                       "simulator": simulators},
         "variants": {v: fit_settings(cfg, v) for v in sorted(cfg.variants)},
     }
+    if cfg.split_half:
+        halves = split_half_rows(cfg, root, seqs)
+        summary["split_half"] = halves
+        summary["split_half_measures"] = {k: {"label": lab, "unit": u} for k, (lab, u) in SPLIT_HALF_MEASURES.items()}
+        summary["split_half_groups"] = _split_half_groups(halves)
     _write_summary(root, summary)
     return summary
+
+
+#: What :func:`split_half_rows` reports per pair of halves: key -> (label, unit).
+SPLIT_HALF_MEASURES: dict[str, tuple[str, str]] = {
+    "rest_distance_mm": ("rest models apart (symmetric mean, rigidly aligned)", "mm"),
+    "bone_diff_mean_mm": ("bone lengths apart, mean absolute", "mm"),
+    "bone_diff_max_mm": ("bone lengths apart, largest", "mm"),
+    "E_d2m_even_mm": ("E_d2m of the even frames' fit", "mm"),
+    "E_d2m_odd_mm": ("E_d2m of the odd frames' fit", "mm"),
+}
+
+
+def half_agreement(even: str | Path, odd: str | Path) -> dict[str, Any]:
+    """How far apart two fits of the same hand are (the halves of a split-half study).
+
+    The rest models (``rest.ply``, :func:`ahs.fit.result.read_fit`) are compared by
+    :func:`ahs.fit.metrics.rest_errors` with the even half's model as "model" and the
+    odd half's as "truth": rigid ICP alignment, then the mean distance from each
+    surface's vertices to the other surface, both directions and their mean, over the
+    hand beyond the even model's wrist cut (its rest wrist joint and middle MCP, as the
+    rest-model error against ground truth is measured).  Bone lengths are the fits'
+    ``parameters.shape.bone_lengths_mm``; the difference is odd minus even, per bone.
+
+    Returns:
+        {"rest_distance_mm", "rest": {"even_to_odd", "odd_to_even": {mean_mm, p95_mm}},
+        "bone_diff_mean_mm", "bone_diff_max_mm", "bone_diff_max_bone",
+        "bone_diff_mm": {bone: odd - even}, "E_d2m_even_mm", "E_d2m_odd_mm",
+        "frames": {"even": [stems], "odd": [stems]}, "handedness"}.
+    Raises:
+        InputError: a fit folder that cannot be read; fits of different hands.
+    """
+    from ahs.errors import InputError
+    from ahs.fit.metrics import rest_errors
+    from ahs.fit.result import read_fit
+
+    a, b = read_fit(even), read_fit(odd)
+    if a.handedness != b.handedness:
+        raise InputError(f"the halves are fits of a {a.handedness} and a {b.handedness} hand", odd)
+    rest = rest_errors(a.rest, _rest_frame(a), b.rest)
+    la = a.raw["parameters"]["shape"]["bone_lengths_mm"]
+    lb = b.raw["parameters"]["shape"]["bone_lengths_mm"]
+    diff = {n: float(lb[n] - la[n]) for n in la if n in lb}
+    absd = {n: abs(v) for n, v in diff.items()}
+    worst = max(absd, key=absd.get) if absd else None
+    return {
+        "rest_distance_mm": rest["mean_mm"],
+        "rest": {"even_to_odd": rest["model_to_true"], "odd_to_even": rest["true_to_model"]},
+        "bone_diff_mean_mm": float(np.mean(list(absd.values()))) if absd else None,
+        "bone_diff_max_mm": absd[worst] if worst else None, "bone_diff_max_bone": worst,
+        "bone_diff_mm": diff,
+        "E_d2m_even_mm": _get(a.raw, ("metrics", "E_d2m_mm")), "E_d2m_odd_mm": _get(b.raw, ("metrics", "E_d2m_mm")),
+        "frames": {"even": list(a.stems), "odd": list(b.stems)}, "handedness": a.handedness,
+    }
+
+
+def _rest_frame(fit: Any) -> Any:
+    """The wrist cut of a fit's rest model (:class:`ahs.fit.metrics.HandFrame`): its rest
+    joints from the fitted shape (``kappa``) on the template's skeleton."""
+    from ahs.fit.metrics import HandFrame
+    from ahs.model import kinematics as kin
+    from ahs.model.hand import load_hand
+    from ahs.model.template import bone_index
+
+    model = load_hand(fit.handedness, fit.config.get("model", {}).get("surface", "loop"))
+    heads, _ = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), fit.kappa)
+    return HandFrame.of_joints(heads.points, bone_index(model.template, "finger3-1"))
+
+
+def split_half_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[str, Any]]:
+    """Per sequence x variant x method of a ``split_half`` study whose two halves are
+    both fitted: the sequence's conditions and :func:`half_agreement` of the even
+    and the odd half's fits."""
+    from ahs.study.runner import fit_name
+
+    rows = []
+    for seq in seqs:
+        for variant in sorted(cfg.variants) or [None]:
+            for m in cfg.methods:
+                names = {h: fit_name(cfg, seq.sid, variant, m, h) for h in ("even", "odd")}
+                if not all((root / "fits" / n / "result.json").is_file() for n in names.values()):
+                    continue
+                agree = half_agreement(root / "fits" / names["even"], root / "fits" / names["odd"])
+                rows.append({"sequence": seq.sid, "subject": seq.subject, "hand": seq.hand or agree["handedness"],
+                             "simulator": seq.simulator, "sensor": seq.sensor, "noise": seq.noise,
+                             "variant": variant or "default", "method": m,
+                             "fits": names, **agree})
+    return rows
+
+
+def _split_half_groups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:func:`split_half_rows` per variant x method x simulator: the mean of each of
+    :data:`SPLIT_HALF_MEASURES` with its 95 % Student-t interval over sequences."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["variant"], r["method"], r["simulator"]), []).append(r)
+    return [{"variant": v, "method": m, "simulator": sim, "n": len(rs),
+             "measures": {k: mean_ci(r[k] for r in rs) for k in SPLIT_HALF_MEASURES}}
+            for (v, m, sim), rs in groups.items()]
 
 
 def summarise_convergence(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:

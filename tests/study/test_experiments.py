@@ -16,12 +16,15 @@ from ahs.study.runner import run_experiment, study_tasks
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED = sorted((REPO / "experiments").glob("*.toml"))
-EXPECTED = {"quickstart", "fit_comparison", "uncertainty_study", "ablations", "real_sr305", "convergence"}
+EXPECTED = {"quickstart", "fit_comparison", "uncertainty_study", "ablations", "real_sr305", "convergence",
+            "personalisation", "real_split_half"}
 
 
 def _missing_real(path: Path) -> bool:
-    """The config names real sequences (the key, not the word in a comment) that are not here."""
-    return any(not (path.parent / q).is_dir() for q in tomllib.loads(path.read_text()).get("sequences", []))
+    """The config names real sequences or folders of them (the keys, not the words in a
+    comment) that are not here."""
+    doc = tomllib.loads(path.read_text())
+    return any(not (path.parent / q).is_dir() for q in (*doc.get("sequences", []), *doc.get("sequences_in", [])))
 
 
 def _ids(p: Path) -> str:
@@ -109,6 +112,25 @@ def test_calibration_smoke_reports_coverage(smoke_root):
         assert cov[tag]["n"] == 6 and 0.0 <= cov[tag]["in90"] <= 1.0
         assert len(cov[tag]["curve"]["coverage"]) == 9 and cov[tag]["sd_factor_for_90"] > 0
     assert summary["bias"]["median_posterior_sd_mm"] > 0
+
+
+def test_personalisation_smoke_fits_held_out_subjects_with_both_simulators(smoke_root):
+    summary = _smoke(REPO / "experiments" / "personalisation.toml", smoke_root)
+    assert {(r["sequence"], r["simulator"]) for r in summary["runs"]} == {
+        ("s200_left_sr300", "template"), ("s200_left_sr300_ref", "reference")}
+    assert [(g["method"], g["simulator"]) for g in summary["by_method"]] == [
+        ("correspondence", "template"), ("correspondence", "reference")]
+    assert all(r["rest_mean_mm"] is not None and isinstance(r["beats_scaled_template"], bool) for r in summary["runs"])
+    assert summary["split"] == "test" and 100 not in {r["subject"] for r in summary["runs"]}
+
+
+def test_real_split_half_smoke_compares_the_halves_of_every_real_sequence(smoke_root):
+    summary = _smoke(REPO / "experiments" / "real_split_half.toml", smoke_root)
+    assert {r["half"] for r in summary["runs"]} == {"even", "odd"}
+    assert summary["split_half"] and all(r["rest_distance_mm"] >= 0 and r["bone_diff_max_mm"] >= 0
+                                         for r in summary["split_half"])
+    html = Path(summary["report"]).read_text()
+    assert "Split-half consistency" in html
 
 
 def test_a_rerun_reuses_every_task_and_gives_the_same_summary(smoke_root, capsys):
