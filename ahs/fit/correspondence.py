@@ -384,6 +384,7 @@ class CorrespondenceFitter:
             if self.callback is not None:
                 self.callback(entry)
 
+        sil = en.Silhouettes.from_data(data, cfg.energy.m2d_dilate_px) if cfg.energy.lambda_m2d > 0 else None
         for stage in cfg.stages:
             ts = time.perf_counter()
             left = cfg.time_budget_s - (time.perf_counter() - t0)
@@ -391,7 +392,8 @@ class CorrespondenceFitter:
                 reasons[stage.name] = "time_budget"
                 break
             if cfg.method == "lifted":
-                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, stage.unknowns, cfg.use_instances, gaps)
+                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, stage.unknowns, cfg.use_instances, gaps,
+                                  sil)
                 lm_cfg = LMConfig(max_iterations=stage.max_iterations, time_budget_s=left, ftol=cfg.ftol,
                                   linear_solver=cfg.linear_solver)
                 post = self._reprojector(model, prob, pts, nrm, frame_of, F)
@@ -405,7 +407,7 @@ class CorrespondenceFitter:
                 reasons[stage.name] = res.reason
             else:
                 unknowns = tuple(u for u in stage.unknowns if u != "corr")
-                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, unknowns, cfg.use_instances, gaps)
+                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, unknowns, cfg.use_instances, gaps, sil)
                 done = 0
                 reason = "max_iterations"
                 while done < stage.max_iterations:
@@ -430,7 +432,8 @@ class CorrespondenceFitter:
                 reasons[stage.name] = reason
             timings[f"stage_{stage.name}"] = time.perf_counter() - ts
         # Final energy with every block (the same energy for both methods).
-        final = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps).evaluate(state, False)
+        final = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps,
+                           sil).evaluate(state, False)
         energies = dict(final["terms"])
         energies["total"] = final["energy"]
         timings["total"] = time.perf_counter() - t0

@@ -118,7 +118,7 @@ __all__ = [
 ]
 
 #: Names of the terms, in the order of the rows of J.
-TERMS = ("data", "normals", "core", "instance", "skeleton", "l2", "prior", "motion", "scale")
+TERMS = ("data", "normals", "m2d", "core", "instance", "skeleton", "l2", "prior", "motion", "scale")
 #: Unknown blocks, in the order of the columns of J (correspondences last, for the Schur complement).
 BLOCKS = ("core", "kappa", "theta", "inst", "corr")
 
@@ -133,6 +133,15 @@ class EnergyConfig:
         lambda_data: weight of the data term (the paper's is 1).
         lambda_norm .. lambda_scale: the supplement's weights.
         lambda_limits: weight of the joint-limit residuals; None = lambda_prior.
+        lambda_core_l2: weight of the core's deviation from the retargeted template
+            ``V_c - T(kappa)`` in the L2 term; None = lambda_l2 (the supplement has one
+            lambda_L2 for both).
+        lambda_m2d: weight of the model-to-data silhouette term (not in the supplement;
+            Tkach et al. 2016's E_m2d in 2D): per frame, ``lambda_m2d`` times the mean
+            squared pixel distance of the model's surface samples that project outside
+            the observed hand mask to that mask.  0: off (the paper's energy).
+        m2d_dilate_px: the mask is dilated by this many pixels first (segmentation
+            and the model's silhouette disagree by a pixel or two at best).
         length_unit: residual length units per metre (100: centimetres).
     """
 
@@ -146,6 +155,9 @@ class EnergyConfig:
     lambda_l2: float = 0.05
     lambda_prior: float = 10.0
     lambda_limits: float | None = None
+    lambda_core_l2: float | None = None
+    lambda_m2d: float = 0.0
+    m2d_dilate_px: int = 2
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
     length_unit: float = 100.0
@@ -164,6 +176,10 @@ class EnergyConfig:
     @property
     def limits_weight(self) -> float:
         return self.lambda_prior if self.lambda_limits is None else self.lambda_limits
+
+    @property
+    def core_l2_weight(self) -> float:
+        return self.lambda_l2 if self.lambda_core_l2 is None else self.lambda_core_l2
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -238,6 +254,10 @@ class EnergyModel:
         coef: (F, 15, K) monomial coefficients of each patch on its support (0 on pads).
         spokes: ARAP spokes of the control mesh.
         regressor: the joint regressor.
+        m2d_cols, m2d_w: (S, K) support and basis weights of the model-to-data term's
+            surface samples: the centre of every control face outside the wrist (faces
+            whose vertices belong mostly to the root bone are left out: where the
+            forearm is cut off, a model and a segmentation disagree by construction).
     """
 
     patches: loop.Patches
@@ -249,6 +269,8 @@ class EnergyModel:
     coef: np.ndarray
     spokes: arap.Spokes
     regressor: JointRegressor
+    m2d_cols: np.ndarray | None = None
+    m2d_w: np.ndarray | None = None
 
     @property
     def n_vertices(self) -> int:
@@ -293,6 +315,12 @@ def _energy_model(model: Any) -> EnergyModel:
         support[f, len(s) :] = np.setdiff1d(np.arange(min(M, 2 * K + 1)), s)[: K - len(s)]
         coef[f, :, : len(s)] = mm[15 * f : 15 * f + 15][:, s].toarray()
     t = model.template
+    Wt = np.asarray(t.weights, dtype=np.float64)
+    faces = np.asarray(t.faces, dtype=np.int64)
+    keep = np.flatnonzero(Wt[faces, 0].mean(axis=1) < 0.5)
+    centre = np.full((len(keep), 2), 1.0 / 3.0)
+    mono = tab.monomials_with_derivatives(centre)[:, 0]  # (S, 15)
+    m2d_w = np.einsum("nm,nmk->nk", mono, coef[keep])
     em = EnergyModel(
         patches=P,
         skeleton=model.skeleton,
@@ -303,6 +331,8 @@ def _energy_model(model: Any) -> EnergyModel:
         coef=coef,
         spokes=arap.spokes_from_faces(t.faces, len(t.vertices)),
         regressor=build_regressor(t.vertices, model.skeleton),
+        m2d_cols=support[keep],
+        m2d_w=m2d_w,
     )
     _EM_CACHE[key] = (model, em)
     return em
@@ -357,6 +387,45 @@ def posed_instance(model: Any, core: np.ndarray, kappa: np.ndarray, theta: np.nd
     """
     X = kin.pose_vertices(model.skeleton, model.template.weights, np.asarray(core, float), theta, kappa).points
     return X if offset is None else X + offset
+
+
+@dataclass(frozen=True)
+class Silhouettes:
+    """The observed hand silhouettes, for the model-to-data term.
+
+    Attributes:
+        fx, fy, cx, cy: the camera (pixels).
+        inside: (F, H, W) bool, each frame's hand mask dilated by ``m2d_dilate_px``.
+        nearest: (F, H, W, 2) int16 (row, column) of the nearest inside pixel
+            (``scipy.ndimage.distance_transform_edt`` indices).
+        usable: (F,) bool, frames with a non-empty mask.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    inside: np.ndarray
+    nearest: np.ndarray
+    usable: np.ndarray
+
+    @staticmethod
+    def from_data(data: Any, dilate_px: int = 2) -> "Silhouettes":
+        """From :class:`ahs.fit.types.FitData` (its frames' masks and intrinsics)."""
+        from scipy import ndimage
+
+        intr = data.intrinsics
+        masks = np.stack([np.asarray(fr.mask, dtype=bool) for fr in data.frames])
+        if dilate_px > 0:
+            st = ndimage.generate_binary_structure(2, 1)
+            masks = np.stack([ndimage.binary_dilation(m, st, iterations=dilate_px) for m in masks])
+        nearest = np.zeros(masks.shape + (2,), dtype=np.int16)
+        usable = masks.reshape(len(masks), -1).any(axis=1)
+        for f, m in enumerate(masks):
+            if usable[f]:
+                idx = ndimage.distance_transform_edt(~m, return_distances=False, return_indices=True)
+                nearest[f] = np.moveaxis(idx, 0, -1)
+        return Silhouettes(float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), masks, nearest, usable)
 
 
 # --------------------------------------------------------------------------- #
@@ -466,7 +535,7 @@ class Problem:
 
     def __init__(self, model: Any, points: np.ndarray, normals: np.ndarray, point_frame: np.ndarray,
                  n_frames: int, config: EnergyConfig, active=BLOCKS, use_instances: bool = True,
-                 frame_gaps: np.ndarray | None = None):
+                 frame_gaps: np.ndarray | None = None, silhouettes: Silhouettes | None = None):
         self.model = model
         self.em = _energy_model(model)
         self.points = np.asarray(points, dtype=np.float64)
@@ -488,6 +557,9 @@ class Problem:
         if gaps.shape != (max(self.F - 1, 0),) or np.any(gaps <= 0):
             raise ValueError(f"frame_gaps must be {max(self.F - 1, 0)} positive numbers")
         self.frame_gaps = gaps
+        if silhouettes is not None and len(silhouettes.inside) != self.F:
+            raise ValueError(f"{len(silhouettes.inside)} silhouettes for {self.F} frames")
+        self.silhouettes = silhouettes if config.lambda_m2d > 0 else None
 
     # -- columns ------------------------------------------------------------ #
 
@@ -529,13 +601,24 @@ class Problem:
         e3 = np.arange(3)
         pt_cols: list[np.ndarray] = []
         pt_vals: list[np.ndarray] = []
+        sil = self.silhouettes
+        n_s = 0 if sil is None else len(em.m2d_w)
+        m2d_r = np.zeros((self.F, n_s, 2))
+        m2d_rows: list[np.ndarray] = []
+        m2d_cols: list[np.ndarray] = []
+        m2d_vals: list[np.ndarray] = []
         for f in range(self.F):
             idx = self.frame_slices[f]
-            if len(idx) == 0:
+            use_m2d = sil is not None and bool(sil.usable[f])
+            if len(idx) == 0 and not use_m2d:
                 continue
             Vf = state.instance_mesh(f)
             posed = kin.pose_vertices(em.skeleton, em.weights, Vf, state.theta[f], state.kappa, jacobian)
             X = posed.points
+            if use_m2d:
+                self._m2d_frame(f, posed, state, jacobian, m2d_r, m2d_rows, m2d_cols, m2d_vals)
+            if len(idx) == 0:
+                continue
             b = SurfaceBasis(*(None if a is None else a[idx]
                                for a in (getattr(basis, fl.name) for fl in dataclasses.fields(basis))))
             cols = b.cols
@@ -606,6 +689,9 @@ class Problem:
                 pt_vals.append(vv)
         rs["data"] = data_r.ravel()
         rs["normals"] = norm_r.ravel() if cfg.lambda_norm > 0 else np.zeros(0)
+        rs["m2d"] = m2d_r.ravel()
+        if m2d_rows:
+            coos["m2d"].add(np.concatenate(m2d_rows), np.concatenate(m2d_cols), np.concatenate(m2d_vals))
 
         # Core ARAP against the retargeted template.
         T = kin.retarget(em.skeleton, em.weights, em.template, state.kappa, jacobian=True)
@@ -673,14 +759,15 @@ class Problem:
                     if c2 is not None:
                         coos["l2"].add(row + eye3M, c2, -sl2)
                 row += 3 * M
-        parts.append(sl2 * (state.core - T.points).ravel())
+        slc = np.sqrt(cfg.core_l2_weight) * L
+        parts.append(slc * (state.core - T.points).ravel())
         if jacobian:
             c2 = self._col("core", eye3M)
             if c2 is not None:
-                coos["l2"].add(row + eye3M, c2, sl2)
+                coos["l2"].add(row + eye3M, c2, slc)
             kc = self._col("kappa", np.arange(self.S))
             if kc is not None:
-                coos["l2"].add((row + eye3M)[:, None], kc[None, :], -sl2 * T.d_kappa.reshape(3 * M, self.S))
+                coos["l2"].add((row + eye3M)[:, None], kc[None, :], -slc * T.d_kappa.reshape(3 * M, self.S))
         rs["l2"] = np.concatenate(parts)
 
         # Pose prior and limits.
@@ -762,6 +849,72 @@ class Problem:
                 pr.append(3 * np.arange(N)[:, None] + e3 + term_rows["normals"].start)
             out["point_rows"] = np.concatenate(pr, axis=1)
         return out
+
+    def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
+                   rows: list, cols_out: list, vals: list) -> None:
+        """Model-to-data rows of frame f: for every surface sample that projects outside
+        the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
+        centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
+        number of samples; so the frame's energy is lambda_m2d times the mean squared
+        pixel distance of its samples outside the silhouette."""
+        em, sil, cfg = self.em, self.silhouettes, self.cfg
+        assert sil is not None and em.m2d_w is not None
+        n_s = len(em.m2d_w)
+        X = posed.points
+        cols = em.m2d_cols
+        x = np.einsum("nk,nkd->nd", em.m2d_w, X[cols])  # (S, 3) camera frame
+        z = x[:, 2]
+        ok = z > 1e-3
+        zs = np.where(ok, z, 1.0)
+        u = sil.fx * x[:, 0] / zs + sil.cx
+        v = sil.fy * x[:, 1] / zs + sil.cy
+        H, W = sil.inside.shape[1:]
+        ci = np.clip(np.floor(u).astype(np.int64), 0, W - 1)
+        ri = np.clip(np.floor(v).astype(np.int64), 0, H - 1)
+        out = ok & ~sil.inside[f, ri, ci]
+        if not out.any():
+            return
+        k = np.flatnonzero(out)
+        q = sil.nearest[f, ri[k], ci[k]].astype(np.float64)  # (n, 2) row, col
+        w = np.sqrt(cfg.lambda_m2d / n_s)
+        r = w * np.stack([u[k] - (q[:, 1] + 0.5), v[k] - (q[:, 0] + 0.5)], axis=1)
+        r_out[f, k] = r
+        if not jacobian:
+            return
+        zk, xk = zs[k], x[k]
+        Jp = np.zeros((len(k), 2, 3))
+        Jp[:, 0, 0] = sil.fx / zk
+        Jp[:, 0, 2] = -sil.fx * xk[:, 0] / zk**2
+        Jp[:, 1, 1] = sil.fy / zk
+        Jp[:, 1, 2] = -sil.fy * xk[:, 1] / zk**2
+        ck = cols[k]
+        wk = em.m2d_w[k]
+        JX = w * Jp[:, :, None, :] * wk[:, None, :, None]  # (n, 2, K, 3)
+        n, K = len(k), ck.shape[1]
+        e3 = np.arange(3)
+        row0 = 2 * (f * n_s + k)  # (n,)
+        rr = row0[:, None] + np.arange(2)  # (n, 2)
+        bc, bv = [], []
+        vcols = self._vcols(f, 3 * ck[:, :, None] + e3)
+        if vcols is not None:
+            JV = np.matmul(JX.transpose(0, 2, 1, 3), posed.d_vertices[ck]).transpose(0, 2, 1, 3)
+            bc.append(vcols.reshape(n, 3 * K))
+            bv.append(JV.reshape(n, 2, 3 * K))
+        JXf = JX.reshape(n, 2, 3 * K)
+        tcols = self._col("theta", np.arange(self.P), f)
+        if tcols is not None:
+            bc.append(np.broadcast_to(tcols, (n, self.P)))
+            bv.append(np.matmul(JXf, posed.d_theta[ck].reshape(n, 3 * K, self.P)))
+        kcols = self._col("kappa", np.arange(self.S))
+        if kcols is not None:
+            bc.append(np.broadcast_to(kcols, (n, self.S)))
+            bv.append(np.matmul(JXf, posed.d_kappa[ck].reshape(n, 3 * K, self.S)))
+        if bc:
+            cc = np.concatenate(bc, axis=1)  # (n, Wd)
+            vv = np.concatenate(bv, axis=2)  # (n, 2, Wd)
+            rows.append(np.broadcast_to(rr[:, :, None], vv.shape).ravel())
+            cols_out.append(np.broadcast_to(cc[:, None, :], vv.shape).ravel())
+            vals.append(vv.ravel())
 
     def clip_correspondence_step(self, delta: np.ndarray, max_uv: float) -> np.ndarray:
         """Scale each point's (du, dv) down to norm <= max_uv (patch-parameter units).

@@ -300,3 +300,65 @@ def test_motion_residual_is_divided_by_the_keyframe_gap(hand, rng):
     d = (st.theta[1] - st.theta[0]) * np.sqrt(prob.cfg.lambda_motion) * prob.motion_units
     assert prob.frame_gaps[0] == 2.0
     assert np.allclose(m, d / 2.0)
+
+
+# --------------------------------------------------------------------------- #
+# The model-to-data silhouette term
+# --------------------------------------------------------------------------- #
+
+
+def _silhouettes(F, H=120, W=160, pixels=((60, 80),)):
+    """Masks of a few pixels: every surface sample elsewhere is outside and pulled
+    towards the nearest of them, so the residuals are smooth for differences."""
+    from types import SimpleNamespace
+
+    from ahs.sensor.camera import Intrinsics
+
+    masks = np.zeros((H, W), dtype=bool)
+    for r, c in pixels:
+        masks[r, c] = True
+    frames = [SimpleNamespace(mask=masks) for _ in range(F)]
+    intr = Intrinsics(width=W, height=H, fx=120.0, fy=120.0, cx=80.0, cy=60.0, depth_unit_mm=1.0)
+    return en.Silhouettes.from_data(SimpleNamespace(intrinsics=intr, frames=frames), dilate_px=0)
+
+
+def test_m2d_jacobian_matches_differences(hand, rng):
+    prob0, st = small_problem(hand, rng)
+    cfg = en.EnergyConfig(lambda_m2d=5.0)
+    prob = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, prob0.F, cfg, en.BLOCKS, True,
+                      frame_gaps=prob0.frame_gaps, silhouettes=_silhouettes(prob0.F))
+    ev = prob.evaluate(st, True)
+    sl = ev["term_rows"]["m2d"]
+    assert ev["terms"]["m2d"] > 0
+    for block, scale in (("core", 1e-3), ("inst", 1e-3), ("kappa", 0.05), ("theta", 0.1)):
+        d = np.zeros(prob.layout.n)
+        o, n = prob.layout.offsets[block], prob.layout.sizes[block]
+        d[o: o + n] = scale * rng.standard_normal(n)
+        fd, an = fd_check(prob, st, d, ev, eps=1e-7)
+        ref = np.abs(an[sl]).max()
+        assert np.abs(fd[sl] - an[sl]).max() <= 1e-5 * ref, block
+        if block == "core":  # with instances, the surface follows the instance meshes only
+            assert ref == 0.0
+        else:
+            assert ref > 0, block
+
+
+def test_m2d_is_zero_inside_the_silhouette_and_the_mean_squared_pixel_distance_outside(hand, rng):
+    prob0, st = small_problem(hand, rng, F=1)
+    full = _silhouettes(1, pixels=[(r, c) for r in range(120) for c in range(160)])
+    cfg = en.EnergyConfig(lambda_m2d=2.0)
+    prob = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, cfg, en.BLOCKS, True, silhouettes=full)
+    assert prob.evaluate(st, False)["terms"]["m2d"] == 0.0
+    one = _silhouettes(1)
+    prob = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, cfg, en.BLOCKS, True, silhouettes=one)
+    em = prob.em
+    X = kin.pose_vertices(hand.skeleton, hand.template.weights, st.inst[0], st.theta[0], st.kappa).points
+    x = np.einsum("nk,nkd->nd", em.m2d_w, X[em.m2d_cols])
+    u = 120.0 * x[:, 0] / x[:, 2] + 80.0
+    v = 120.0 * x[:, 1] / x[:, 2] + 60.0
+    d2 = (u - 80.5) ** 2 + (v - 60.5) ** 2
+    inside = (np.floor(u) == 80) & (np.floor(v) == 60)
+    assert prob.evaluate(st, False)["terms"]["m2d"] == pytest.approx(2.0 * np.mean(np.where(inside, 0.0, d2)))
+    # Off by default: the paper's energy.
+    assert en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, en.EnergyConfig(), en.BLOCKS, True,
+                      silhouettes=one).evaluate(st, False)["terms"]["m2d"] == 0.0
