@@ -107,15 +107,15 @@ from ahs import __version__
 from ahs.errors import InputError
 from ahs.io.sequence import GroundTruth, write_sequence
 from ahs.sensor.camera import Intrinsics
-from ahs.sensor.noise import NOISE_PRESETS, add_noise, noise_preset
+from ahs.sensor.noise import add_noise, noise_preset
 from ahs.sensor.presets import (
     forearm_mesh,
     load_preset,
-    preset_names,
     table_mesh,
     wall_mesh,
 )
 from ahs.sensor.render import DepthRenderer
+from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec
 
 __all__ = [
     "BACKGROUNDS",
@@ -137,7 +137,6 @@ __all__ = [
     "simulate_reference_sequence",
 ]
 
-BACKGROUNDS = ("wall", "table", "none")
 DATA_FILE = "reference_hand_left.npz"
 FOREARM_BONE = "lowerarm.L"
 FINGERS = ("thumb", "index", "middle", "ring", "little")
@@ -542,21 +541,7 @@ class ReferenceSpec:
 
     def validate(self) -> None:
         """Raises :class:`InputError` (one line) for the first bad field."""
-        if self.hand not in ("left", "right"):
-            raise InputError(f"unknown handedness {self.hand!r} (expected left or right)")
-        if self.background not in BACKGROUNDS:
-            raise InputError(f"unknown background {self.background!r} (expected {', '.join(BACKGROUNDS)})")
-        if self.noise not in ("sensor", *NOISE_PRESETS):
-            raise InputError(f"unknown noise model {self.noise!r} (expected sensor, {', '.join(NOISE_PRESETS)})")
-        if not 1 <= self.frames <= 1000:
-            raise InputError(f"frames must be between 1 and 1000, got {self.frames}")
-        if self.sensor not in preset_names():
-            raise InputError(f"unknown sensor {self.sensor!r} (expected {', '.join(preset_names())})")
-        if not 1 <= self.frame_step <= 1000:
-            raise InputError(f"frame_step must be between 1 and 1000, got {self.frame_step}")
-        for name in ("subject_seed", "motion_seed"):
-            if not 0 <= getattr(self, name) < 2**63:  # numpy's SeedSequence takes non-negative ints
-                raise InputError(f"{name} must be a non-negative integer, got {getattr(self, name)}")
+        check_sequence_spec(self)
         s = self.image_scale
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.1 <= s <= 2.0:
             raise InputError(f"image_scale must be a number between 0.1 and 2, got {s!r}")

@@ -33,12 +33,12 @@ from ahs.io.sequence import GroundTruth, write_sequence
 from ahs.model import kinematics as kin
 from ahs.model.hand import load_hand
 from ahs.model.shape import apply_shape
-from ahs.sensor.noise import NOISE_PRESETS, add_noise, noise_preset
-from ahs.sensor.presets import forearm_mesh, load_preset, preset_names, table_mesh, wall_mesh
+from ahs.sensor.noise import add_noise, noise_preset
+from ahs.sensor.presets import forearm_mesh, load_preset, table_mesh, wall_mesh
 from ahs.sensor.render import DepthRenderer
+from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec  # noqa: F401 (BACKGROUNDS: re-exported)
 from ahs.sensor.subjects import calibration_motion, sample_subject
 
-BACKGROUNDS = ("wall", "table", "none")
 
 
 @dataclass(frozen=True)
@@ -76,23 +76,9 @@ class SimulationSpec:
     frame_step: int = 8
 
     def validate(self) -> None:
-        if self.hand not in ("left", "right"):
-            raise InputError(f"unknown handedness {self.hand!r} (expected left or right)")
-        if self.background not in BACKGROUNDS:
-            raise InputError(f"unknown background {self.background!r} (expected {', '.join(BACKGROUNDS)})")
-        if self.noise not in ("sensor", *NOISE_PRESETS):
-            raise InputError(f"unknown noise model {self.noise!r} (expected sensor, {', '.join(NOISE_PRESETS)})")
-        if not 1 <= self.frames <= 1000:
-            raise InputError(f"frames must be between 1 and 1000, got {self.frames}")
-        if self.sensor not in preset_names():
-            raise InputError(f"unknown sensor {self.sensor!r} (expected {', '.join(preset_names())})")
-        if not 1 <= self.frame_step <= 1000:
-            raise InputError(f"frame_step must be between 1 and 1000, got {self.frame_step}")
+        check_sequence_spec(self)
         if not 1 <= self.density <= 16:
             raise InputError(f"density must be between 1 and 16, got {self.density}")
-        for name in ("subject_seed", "motion_seed"):
-            if not 0 <= getattr(self, name) < 2**63:  # numpy's SeedSequence takes non-negative ints
-                raise InputError(f"{name} must be a non-negative integer, got {getattr(self, name)}")
 
 
 def _log(msg: str, quiet: bool) -> None:
