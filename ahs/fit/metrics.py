@@ -37,7 +37,7 @@ from scipy import ndimage
 from ahs.errors import InputError
 from ahs.fit.types import FitData, FitParams
 
-__all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_distance", "gt_metrics",
+__all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_overflow", "silhouette_distance", "gt_metrics",
            "surface_distances", "similarity_align", "align_rest", "rest_errors", "HandFrame", "bone_errors",
            "bone_lengths_mm", "true_bone_lengths", "WRIST_MARGIN_MM"]
 
@@ -112,10 +112,19 @@ def silhouette_distance(rendered: npt.ArrayLike, mask: npt.ArrayLike) -> tuple[f
 
 def e_m2d(surfaces: Seq[Mesh], data: FitData) -> tuple[float, list[float]]:
     """Model-to-data silhouette distance: (mean over frames in px, per-frame in px)."""
+    mean, per, _ = silhouette_overflow(surfaces, data)
+    return mean, per
+
+
+def silhouette_overflow(surfaces: Seq[Mesh], data: FitData) -> tuple[float, list[float], list[float]]:
+    """E_m2d (mean over frames, px), its per-frame values (px), and per frame the share
+    of the model's rendered pixels that fall outside the observed hand mask (0..1; 0
+    for a frame where nothing of the model is rendered)."""
     from ahs.sensor.render import DepthRenderer
 
     _check_frames(surfaces, data)
     per: list[float] = []
+    share: list[float] = []
     renderer = DepthRenderer(data.intrinsics, stride=1)
     topology = None
     for surf, fr in zip(surfaces, data.frames):
@@ -126,8 +135,11 @@ def e_m2d(surfaces: Seq[Mesh], data: FitData) -> tuple[float, list[float]]:
         else:
             renderer.set_vertices("model", V)
         res = renderer.render()
-        per.append(silhouette_distance(res.mask, fr.mask)[0])
-    return (float(np.mean(per)) if per else 0.0), per
+        d, n_out = silhouette_distance(res.mask, fr.mask)
+        per.append(d)
+        n_model = int(np.asarray(res.mask, dtype=bool).sum())
+        share.append(n_out / n_model if n_model else 0.0)
+    return (float(np.mean(per)) if per else 0.0), per, share
 
 
 # -- ground truth ---------------------------------------------------------------------------

@@ -164,11 +164,13 @@ def compute_metrics(model: Any, params: FitParams, data: FitData, level: int = S
 
     surfaces = posed_surfaces(model, params, level)
     d2m, d2m_f = M.e_d2m(surfaces, data)
-    m2d, m2d_f = M.e_m2d(surfaces, data)
+    m2d, m2d_f, outside = M.silhouette_overflow(surfaces, data)
     out: dict[str, Any] = {
         "E_d2m_mm": d2m, "E_m2d_px": m2d,
-        "per_frame": {fr.stem: {"E_d2m_mm": a, "E_m2d_px": b}
-                      for fr, a, b in zip(data.frames, d2m_f, m2d_f)},
+        # The share of the model's pixels where the observed hand is not (median over frames).
+        "model_outside_share": float(np.median(outside)) if outside else 0.0,
+        "per_frame": {fr.stem: {"E_d2m_mm": a, "E_m2d_px": b, "model_outside_share": c}
+                      for fr, a, b, c in zip(data.frames, d2m_f, m2d_f, outside)},
     }
     if truth:
         gt = truth_metrics(model, params, data, seq_path, level, surfaces=surfaces)

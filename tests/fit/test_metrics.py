@@ -112,6 +112,9 @@ def test_e_m2d_renders_the_model_against_the_silhouette():
     mean, per = M.e_m2d([(V, F), (V, F)], _data([V, V], [shrunk, full]))
     assert per[0] == pytest.approx(2.0)  # columns 1, 2, 3 px outside
     assert per[1] == 0.0 and mean == pytest.approx(1.0)
+    # The share of the model's pixels outside: 3 of its columns.
+    _, _, share = M.silhouette_overflow([(V, F), (V, F)], _data([V, V], [shrunk, full]))
+    assert share[1] == 0.0 and share[0] == pytest.approx(3 / len(c_in))
 
 
 def _gt_folder(tmp_path, frames, rest, bone_lengths, names=None):
