@@ -112,6 +112,21 @@ class CorrespondenceConfig:
             parameters (a patch is the unit triangle); inf = none.
         reproject_sigmas: re-project correspondences whose data residual exceeds this
             many sigma_x after each accepted step (lifted only; inf = never).
+        screen_factor: before the first stage that moves the shape (core, kappa or
+            inst), frames that the pose stage left badly posed are set aside: a frame
+            whose mean point-to-model distance exceeds ``screen_factor`` times the
+            median over frames (or, with the silhouette term on, whose model overflows
+            the observed mask by more than ``screen_factor**2`` times the median mean
+            squared pixel distance) fits no shape.  One mis-posed frame otherwise pulls
+            the shape towards whatever explains it (a side view with a finger on the
+            wrong side, measured: 5 of 10 quickstart frames 3-4 mm off after the pose
+            stage).  At most ``screen_max_fraction`` of the frames, the worst, are set
+            aside; 0 = off (the paper), the default: measured on the training subjects
+            at 2 it set aside no frame of one (half its frames were off, which lifts the
+            median) and 3 of 10 of the other, whose rest error rose from 0.68 to 0.75 mm.
+        repose_iterations: after the shape stages, LM iterations of a last pose stage
+            (theta, corr) over every frame with the shape fixed, when frames were set
+            aside, so that their poses are fitted to the final shape.
     """
 
     energy: en.EnergyConfig = en.EnergyConfig()
@@ -126,10 +141,15 @@ class CorrespondenceConfig:
     ftol: float = 1e-5
     reproject_sigmas: float = 0.0
     max_uv_step: float = math.inf
+    screen_factor: float = 0.0
+    screen_max_fraction: float = 0.5
+    repose_iterations: int = 15
 
     def __post_init__(self) -> None:
         if self.method not in ("lifted", "icp"):
             raise ValueError("method must be 'lifted' or 'icp'")
+        if not self.screen_factor >= 0 or not 0 <= self.screen_max_fraction < 1 or self.repose_iterations < 0:
+            raise ValueError("screen_factor must be >= 0, screen_max_fraction in [0, 1), repose_iterations >= 0")
         for s in self.stages:
             bad = set(s.unknowns) - set(en.BLOCKS)
             if bad:
@@ -354,6 +374,52 @@ class CorrespondenceFitter:
 
         return post
 
+    def _lifted_stage(self, model: Any, stage: Stage, state: en.State, pts: np.ndarray, nrm: np.ndarray,
+                      frame_of: np.ndarray, keep: np.ndarray, F: int, gaps: np.ndarray,
+                      sil: en.Silhouettes | None, left: float, cb: Callable, it0: int) -> tuple[en.State, Any]:
+        """One lifted LM stage on the points of the frames in ``keep`` (F,) bool; the
+        correspondences of the other points are carried through unchanged."""
+        cfg = self.config
+        idx = np.flatnonzero(keep[frame_of])
+        sub = state.replace(face_idx=state.face_idx[idx], uv=state.uv[idx])
+        s_sil = None if sil is None else dataclasses.replace(sil, usable=sil.usable & keep)
+        prob = en.Problem(model, pts[idx], nrm[idx], frame_of[idx], F, cfg.energy, stage.unknowns, cfg.use_instances,
+                          gaps, s_sil)
+        lm_cfg = LMConfig(max_iterations=stage.max_iterations, time_budget_s=left, ftol=cfg.ftol,
+                          linear_solver=cfg.linear_solver)
+        post = self._reprojector(model, prob, pts[idx], nrm[idx], frame_of[idx], F)
+        res = levenberg_marquardt(prob.evaluate, prob.retract, sub, lm_cfg, prob.layout.n_point_blocks, 2, cb, it0,
+                                  {"stage": stage.name, "method": "lifted"}, post, prob.precond_blocks(),
+                                  lambda d, p=prob: p.clip_correspondence_step(d, cfg.max_uv_step))
+        fi, uv = state.face_idx.copy(), state.uv.copy()
+        fi[idx], uv[idx] = res.state.face_idx, res.state.uv
+        return res.state.replace(face_idx=fi, uv=uv), res
+
+    def _screen(self, model: Any, pts: np.ndarray, nrm: np.ndarray, frame_of: np.ndarray, F: int,
+                gaps: np.ndarray, state: en.State, sil: en.Silhouettes | None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Which frames may fit the shape (:attr:`CorrespondenceConfig.screen_factor`):
+        (F,) bool, and what was measured (per-frame mean point-to-model distance in mm,
+        and mean squared silhouette overflow in px^2 where the silhouettes are on)."""
+        cfg = self.config
+        prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps, sil)
+        d = np.linalg.norm(pts - prob.surface_points(state), axis=1) * 1e3
+        d_f = np.array([d[frame_of == f].mean() if np.any(frame_of == f) else 0.0 for f in range(F)])
+        score = d_f / max(float(np.median(d_f)), 1e-9)
+        info: dict[str, Any] = {"point_distance_mm": d_f.tolist()}
+        if sil is not None and cfg.energy.lambda_m2d > 0:
+            ev = prob.evaluate(state, False)
+            r = ev["r"][ev["term_rows"]["m2d"]].reshape(F, -1)
+            o_f = (r * r).sum(axis=1) / cfg.energy.lambda_m2d
+            info["overflow_px2"] = o_f.tolist()
+            score = np.maximum(score, np.sqrt(o_f / max(float(np.median(o_f)), 1.0)))
+        bad = score > cfg.screen_factor
+        n_max = int(cfg.screen_max_fraction * F)
+        if bad.sum() > n_max:
+            bad = np.zeros(F, bool)
+            bad[np.argsort(-score)[:n_max]] = True
+        info["score"] = score.tolist()
+        return ~bad, info
+
     def fit(self, model: Any, data: FitData, init: FitParams) -> FitOutcome:
         cfg = self.config
         t0 = time.perf_counter()
@@ -385,6 +451,8 @@ class CorrespondenceFitter:
                 self.callback(entry)
 
         sil = en.Silhouettes.from_data(data, cfg.energy.m2d_dilate_px) if cfg.energy.lambda_m2d > 0 else None
+        active = np.ones(F, bool)
+        screen: dict[str, Any] | None = None
         for stage in cfg.stages:
             ts = time.perf_counter()
             left = cfg.time_budget_s - (time.perf_counter() - t0)
@@ -392,17 +460,13 @@ class CorrespondenceFitter:
                 reasons[stage.name] = "time_budget"
                 break
             if cfg.method == "lifted":
-                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, stage.unknowns, cfg.use_instances, gaps,
-                                  sil)
-                lm_cfg = LMConfig(max_iterations=stage.max_iterations, time_budget_s=left, ftol=cfg.ftol,
-                                  linear_solver=cfg.linear_solver)
-                post = self._reprojector(model, prob, pts, nrm, frame_of, F)
-                res = levenberg_marquardt(prob.evaluate, prob.retract, state, lm_cfg,
-                                          prob.layout.n_point_blocks, 2, cb, it_total,
-                                          {"stage": stage.name, "method": "lifted"}, post,
-                                          prob.precond_blocks(),
-                                          lambda d, p=prob: p.clip_correspondence_step(d, cfg.max_uv_step))
-                state = res.state
+                shape_stage = bool({"core", "kappa", "inst"} & set(stage.unknowns))
+                if shape_stage and cfg.screen_factor > 0 and screen is None:
+                    active, screen = self._screen(model, pts, nrm, frame_of, F, gaps, state, sil)
+                    screen["stems"] = [data.stems[f] for f in np.flatnonzero(~active)]
+                keep = active if shape_stage else np.ones(F, bool)
+                state, res = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left,
+                                                cb, it_total)
                 it_total += res.iterations
                 reasons[stage.name] = res.reason
             else:
@@ -431,6 +495,22 @@ class CorrespondenceFitter:
                 it_total += done
                 reasons[stage.name] = reason
             timings[f"stage_{stage.name}"] = time.perf_counter() - ts
+        if screen is not None and not active.all() and cfg.repose_iterations > 0:
+            # The frames set aside get their poses fitted to the final shape, from fresh
+            # closest points (their correspondences were left behind while the shape moved).
+            ts = time.perf_counter()
+            left = cfg.time_budget_s - (time.perf_counter() - t0)
+            if left > 0:
+                out = ~active[frame_of]
+                fi_o, uv_o = self._correspondences(model, pts, frame_of, F, state)
+                state = state.replace(face_idx=np.where(out, fi_o, state.face_idx),
+                                      uv=np.where(out[:, None], uv_o, state.uv))
+                repose = Stage("repose", ("theta", "corr"), cfg.repose_iterations)
+                state, res = self._lifted_stage(model, repose, state, pts, nrm, frame_of, np.ones(F, bool), F, gaps,
+                                                sil, left, cb, it_total)
+                it_total += res.iterations
+                reasons["repose"] = res.reason
+            timings["stage_repose"] = time.perf_counter() - ts
         # Final energy with every block (the same energy for both methods).
         final = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps,
                            sil).evaluate(state, False)
@@ -450,6 +530,7 @@ class CorrespondenceFitter:
                 "stop_reasons": reasons,
                 "n_points": int(len(pts)),
                 "n_reprojected": int(self._n_reprojected),
+                "screened": screen,
                 "face_idx": state.face_idx.tolist(),
                 "uv": state.uv.tolist(),
             },

@@ -2,7 +2,8 @@
 
 Weights are the supplement's (``supplementary-user-specific-hand-modeling.md``, sec. 2):
 sigma_x 0.3, lambda_norm 0.1, lambda_core 3, lambda_inst 2.5, lambda_skeleton 0.5,
-lambda_L2 0.05, lambda_prior 10, lambda_motion 300, lambda_scale 1000.  All of them,
+lambda_L2 0.05 (200 here: see "L2" below), lambda_prior 10, lambda_motion 300,
+lambda_scale 1000.  All of them,
 the robust kernel and the length unit live in the frozen :class:`EnergyConfig`.
 
 Convention
@@ -72,6 +73,19 @@ skeleton   sqrt(lambda_skeleton) L (J(kappa) - A V_c): the user's rest joints (h
            A @ template = template joints (:mod:`ahs.fit.joints`).
 L2         sqrt(lambda_L2) L [(V_f - V_c) for every f; V_c - T(kappa)]: small
            instance offsets and small core deviation; fixes the gauge of ARAP.
+           lambda_L2 is 200, not the supplement's 0.05 (a measured departure): ARAP
+           cannot see a translation or a near-rigid turn of a finger, so at 0.05 the
+           core drifted 5 mm (median; 30 mm at most) from the retargeted template and
+           the instances re-posed digits (8-24 mm offsets), while the posed frames fitted
+           the data.  Measured on the training subjects (template simulator subject 3,
+           reference simulator subject 1; 10 frames, 400 points, SR300), rest-model
+           error against the truth / best-scaled template: 0.05: 4.06 / 0.68 and 1.72 /
+           0.99 mm; 5: 0.97, 0.85; 50: 0.57, 0.68; 200: 0.53, 0.65 mm; bone-length MAE
+           1.87 -> 1.14 and 2.46 -> 1.75 mm.  Removing the instances (1.96-4.41 mm) or
+           the motion term (3.88 mm) did not help: the core was what went wrong.  With
+           lengths in centimetres and the data term in units of sigma_x (see above), the
+           supplement's 0.05 was meant for another normalisation; the other weights keep
+           the supplement's values.
 prior      sqrt(lambda_prior) [prior_residuals(theta_f); limit_residuals(theta_f)]
            (:mod:`ahs.model.pose_prior`), per frame.
 motion     sqrt(lambda_motion) U (theta_f - theta_{f-1}) / g_f, f >= 1, U = 1 for angles
@@ -142,6 +156,11 @@ class EnergyConfig:
             the observed hand mask to that mask.  0: off (the paper's energy).
         m2d_dilate_px: the mask is dilated by this many pixels first (segmentation
             and the model's silhouette disagree by a pixel or two at best).
+        lambda_global_scale: weight of ``(kappa_0 - 1)^2``, the global scale's pull to
+            the template's size; None = lambda_scale (the supplement has one weight for
+            every entry of kappa).  Measured on the training subjects: 100 for the
+            global scale with 5000 for the bone scales gave rest errors 0.56 / 0.83 mm
+            against 0.53 / 0.65 mm with the supplement's single weight, so it stays None.
         length_unit: residual length units per metre (100: centimetres).
     """
 
@@ -152,12 +171,13 @@ class EnergyConfig:
     lambda_core: float = 3.0
     lambda_inst: float = 2.5
     lambda_skeleton: float = 0.5
-    lambda_l2: float = 0.05
+    lambda_l2: float = 200.0
     lambda_prior: float = 10.0
     lambda_limits: float | None = None
     lambda_core_l2: float | None = None
     lambda_m2d: float = 0.0
     m2d_dilate_px: int = 2
+    lambda_global_scale: float | None = None
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
     length_unit: float = 100.0
@@ -176,6 +196,10 @@ class EnergyConfig:
     @property
     def limits_weight(self) -> float:
         return self.lambda_prior if self.lambda_limits is None else self.lambda_limits
+
+    @property
+    def global_scale_weight(self) -> float:
+        return self.lambda_scale if self.lambda_global_scale is None else self.lambda_global_scale
 
     @property
     def core_l2_weight(self) -> float:
@@ -801,7 +825,8 @@ class Problem:
         rs["motion"] = np.concatenate(parts) if parts else np.zeros(0)
 
         # Scale.
-        ssc = np.sqrt(cfg.lambda_scale)
+        ssc = np.full(self.S, np.sqrt(cfg.lambda_scale))
+        ssc[0] = np.sqrt(cfg.global_scale_weight)
         rs["scale"] = ssc * (state.kappa - 1.0)
         if jacobian:
             kc = self._col("kappa", np.arange(self.S))
