@@ -655,7 +655,6 @@ class Problem:
             rho, g, dg = robust_kernel(s, cfg.sigma_x, cfg.kernel)
             data_r[idx] = sd * g[:, None] * e
             # Row blocks per point: 3 data rows, 3 normal rows -> d/dX (n, R, K, 3), d/duv (n, R, 2).
-            n = len(idx)
             Mrob = sd * (g[:, None, None] * np.eye(3) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :])
             JX_d = -L * Mrob[:, :, None, :] * b.w[:, None, :, None]  # (n,3,K,3)
             Juv_d = -L * np.einsum("nrc,ncj->nrj", Mrob, np.stack([Su, Sv], axis=2))
@@ -683,25 +682,9 @@ class Problem:
                 Juv = np.concatenate([Juv_d, Juv_n], axis=1)
             else:
                 JX, Juv = JX_d, Juv_d
-            R, K = JX.shape[1], JX.shape[2]
             # Fixed-width rows: [V (3K) | theta (P) | kappa (S) | uv (2)], columns distinct
             # within a row (the padded support vertices are distinct, with zero weight).
-            bc, bv = [], []
-            vcols = self._vcols(f, 3 * cols[:, :, None] + e3)  # (n, K, 3)
-            if vcols is not None:
-                A = posed.d_vertices[cols]  # (n, K, 3, 3)
-                JV = np.matmul(JX.transpose(0, 2, 1, 3), A).transpose(0, 2, 1, 3)  # (n, R, K, 3)
-                bc.append(vcols.reshape(n, 3 * K))
-                bv.append(JV.reshape(n, R, 3 * K))
-            JXf = JX.reshape(n, R, 3 * K)
-            tcols = self._col("theta", np.arange(self.P), f)
-            if tcols is not None:
-                bc.append(np.broadcast_to(tcols, (n, self.P)))
-                bv.append(np.matmul(JXf, posed.d_theta[cols].reshape(n, 3 * K, self.P)))
-            kcols = self._col("kappa", np.arange(self.S))
-            if kcols is not None:
-                bc.append(np.broadcast_to(kcols, (n, self.S)))
-                bv.append(np.matmul(JXf, posed.d_kappa[cols].reshape(n, 3 * K, self.S)))
+            bc, bv = self._surface_columns(f, posed, cols, JX)
             ucols = self._col("corr", 2 * idx[:, None] + np.arange(2))  # (n, 2)
             if ucols is not None:
                 bc.append(ucols)
@@ -875,6 +858,35 @@ class Problem:
             out["point_rows"] = np.concatenate(pr, axis=1)
         return out
 
+    def _surface_columns(self, f: int, posed: Any, cols: np.ndarray, JX: np.ndarray) -> tuple[list, list]:
+        """Chain rows that depend on surface points of frame f through the skinning.
+
+        Args:
+            cols: (n, K) control vertices of each point's patch support.
+            JX: (n, R, K, 3) derivative of each point's R residual rows with respect to
+                the posed control vertices of its support.
+        Returns:
+            column blocks (n, w_i) and value blocks (n, R, w_i) for the rest mesh the
+            frame's surface depends on (V_f or V_c), theta_f and kappa, where active.
+        """
+        n, R, K = JX.shape[0], JX.shape[1], JX.shape[2]
+        bc, bv = [], []
+        vcols = self._vcols(f, 3 * cols[:, :, None] + np.arange(3))  # (n, K, 3)
+        if vcols is not None:
+            JV = np.matmul(JX.transpose(0, 2, 1, 3), posed.d_vertices[cols]).transpose(0, 2, 1, 3)  # (n, R, K, 3)
+            bc.append(vcols.reshape(n, 3 * K))
+            bv.append(JV.reshape(n, R, 3 * K))
+        JXf = JX.reshape(n, R, 3 * K)
+        tcols = self._col("theta", np.arange(self.P), f)
+        if tcols is not None:
+            bc.append(np.broadcast_to(tcols, (n, self.P)))
+            bv.append(np.matmul(JXf, posed.d_theta[cols].reshape(n, 3 * K, self.P)))
+        kcols = self._col("kappa", np.arange(self.S))
+        if kcols is not None:
+            bc.append(np.broadcast_to(kcols, (n, self.S)))
+            bv.append(np.matmul(JXf, posed.d_kappa[cols].reshape(n, 3 * K, self.S)))
+        return bc, bv
+
     def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
                    rows: list, cols_out: list, vals: list) -> None:
         """Model-to-data rows of frame f: for every surface sample that projects outside
@@ -915,25 +927,9 @@ class Problem:
         ck = cols[k]
         wk = em.m2d_w[k]
         JX = w * Jp[:, :, None, :] * wk[:, None, :, None]  # (n, 2, K, 3)
-        n, K = len(k), ck.shape[1]
-        e3 = np.arange(3)
         row0 = 2 * (f * n_s + k)  # (n,)
         rr = row0[:, None] + np.arange(2)  # (n, 2)
-        bc, bv = [], []
-        vcols = self._vcols(f, 3 * ck[:, :, None] + e3)
-        if vcols is not None:
-            JV = np.matmul(JX.transpose(0, 2, 1, 3), posed.d_vertices[ck]).transpose(0, 2, 1, 3)
-            bc.append(vcols.reshape(n, 3 * K))
-            bv.append(JV.reshape(n, 2, 3 * K))
-        JXf = JX.reshape(n, 2, 3 * K)
-        tcols = self._col("theta", np.arange(self.P), f)
-        if tcols is not None:
-            bc.append(np.broadcast_to(tcols, (n, self.P)))
-            bv.append(np.matmul(JXf, posed.d_theta[ck].reshape(n, 3 * K, self.P)))
-        kcols = self._col("kappa", np.arange(self.S))
-        if kcols is not None:
-            bc.append(np.broadcast_to(kcols, (n, self.S)))
-            bv.append(np.matmul(JXf, posed.d_kappa[ck].reshape(n, 3 * K, self.S)))
+        bc, bv = self._surface_columns(f, posed, ck, JX)
         if bc:
             cc = np.concatenate(bc, axis=1)  # (n, Wd)
             vv = np.concatenate(bv, axis=2)  # (n, 2, Wd)
