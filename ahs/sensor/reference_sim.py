@@ -115,7 +115,7 @@ from ahs.sensor.presets import (
     wall_mesh,
 )
 from ahs.sensor.render import DepthRenderer
-from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec
+from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec, keyframe_stems
 
 __all__ = [
     "BACKGROUNDS",
@@ -637,9 +637,7 @@ def simulate_reference_sequence(out: str | Path, spec: ReferenceSpec = Reference
          quiet)
 
     renderer = DepthRenderer(intr)
-    last = (spec.frames - 1) * spec.frame_step
-    width = max(3, len(str(last)))
-    stems = [f"{i * spec.frame_step:0{width}d}" for i in range(spec.frames)]
+    stems = keyframe_stems(spec.frames, spec.frame_step)
     depth = np.zeros((spec.frames, intr.height, intr.width))
     clean = np.zeros_like(depth)
     masks = np.zeros(depth.shape, dtype=bool)

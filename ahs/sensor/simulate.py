@@ -36,7 +36,7 @@ from ahs.model.shape import apply_shape
 from ahs.sensor.noise import add_noise, noise_preset
 from ahs.sensor.presets import forearm_mesh, load_preset, table_mesh, wall_mesh
 from ahs.sensor.render import DepthRenderer
-from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec  # noqa: F401 (BACKGROUNDS: re-exported)
+from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec, keyframe_stems  # noqa: F401 (BACKGROUNDS: re-exported)
 from ahs.sensor.subjects import calibration_motion, sample_subject
 
 
@@ -122,9 +122,7 @@ def simulate_sequence(out: str | Path, spec: SimulationSpec = SimulationSpec(), 
         # Below the hand and the forearm stub (which hangs down by up to its 25 cm).
         renderer.add_mesh("table", *table_mesh(0.3))
 
-    last = (spec.frames - 1) * spec.frame_step
-    width = max(3, len(str(last)))
-    stems = [f"{i * spec.frame_step:0{width}d}" for i in range(spec.frames)]
+    stems = keyframe_stems(spec.frames, spec.frame_step)
     depth = np.zeros((spec.frames, intr.height, intr.width))
     clean = np.zeros_like(depth)
     masks = np.zeros(depth.shape, dtype=bool)

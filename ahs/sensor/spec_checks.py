@@ -35,3 +35,11 @@ def check_sequence_spec(spec: Any) -> None:
     for name in ("subject_seed", "motion_seed"):
         if not 0 <= getattr(spec, name) < 2**63:  # numpy's SeedSequence takes non-negative ints
             raise InputError(f"{name} must be a non-negative integer, got {getattr(spec, name)}")
+
+
+def keyframe_stems(frames: int, frame_step: int) -> list[str]:
+    """The stems of a simulated sequence's frames: the video frame numbers (at 30 fps)
+    of its keyframes, zero-padded to at least 3 digits so that their natural order is
+    the frame order (``000``, ``008``, ...)."""
+    width = max(3, len(str((frames - 1) * frame_step)))
+    return [f"{i * frame_step:0{width}d}" for i in range(frames)]
