@@ -196,11 +196,13 @@ def test_params_validation():
 
 
 @pytest.mark.skipif(not (REAL / "sr305_subject0_open_palm").is_dir(), reason="no real data")
-def test_real_frames_give_one_hand_sized_region():
+def test_real_frames_give_one_hand_sized_region(tmp_path):
     seq = read_sequence(REAL / "sr305_subject0_open_palm")
     masks, infos = segment_sequence(seq, return_info=True)
-    out = Path(os.environ.get("AHS_REAL_MASKS", "/tmp/real_masks"))
-    save_masks(seq, masks, out)
+    # AHS_REAL_MASKS names a folder to keep the masks in for inspection (an earlier mask
+    # folder there is replaced; anything else is refused, as with ahs segment --force).
+    out = Path(os.environ["AHS_REAL_MASKS"]) if os.environ.get("AHS_REAL_MASKS") else tmp_path / "real_masks"
+    save_masks(seq, masks, out, force=True)
     for stem, m, info in zip(seq.stems, masks, infos):
         _, n = ndimage.label(m)
         assert n == 1, stem
