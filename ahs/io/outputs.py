@@ -98,25 +98,34 @@ def is_output(folder: str | Path, kind: str) -> bool:
     return m is not None and m.kind == kind
 
 
-def manifest(folder: str | Path) -> list[str]:
-    """Every file under ``folder`` (relative POSIX paths, sorted), leaving out ahs's own
-    dot-files and nested outputs (folders with a marker of their own)."""
-    root = Path(folder)
-    out: list[str] = []
+def _walk(root: Path) -> tuple[list[Path], list[Path]]:
+    """The files and links under ``root`` (sorted), leaving out ahs's own dot-files and
+    the contents of nested outputs (folders with a readable marker of their own), and
+    those nested output folders."""
+    files: list[Path] = []
+    nested: list[Path] = []
 
     def walk(d: Path) -> None:
         for e in sorted(d.iterdir()):
             if e.name.startswith(OWN_PREFIX):
                 continue
             if e.is_dir() and not e.is_symlink():
-                if (e / MARKER).is_file():
-                    continue
-                walk(e)
+                if read_marker(e) is not None:
+                    nested.append(e)
+                else:
+                    walk(e)
             else:
-                out.append(e.relative_to(root).as_posix())
+                files.append(e)
 
     walk(root)
-    return out
+    return files, nested
+
+
+def manifest(folder: str | Path) -> list[str]:
+    """Every file under ``folder`` (relative POSIX paths, sorted), leaving out ahs's own
+    dot-files and nested outputs (folders with a marker of their own)."""
+    root = Path(folder)
+    return [f.relative_to(root).as_posix() for f in _walk(root)[0]]
 
 
 def write_marker(folder: str | Path, kind: str, files: Iterable[str] | None = None) -> None:
@@ -148,22 +157,11 @@ def foreign_files(folder: str | Path) -> list[Path]:
     root = Path(folder)
     m = read_marker(root)
     listed = m.files if m is not None else frozenset()
-    out: list[Path] = []
-
-    def walk(d: Path) -> None:
-        for e in sorted(d.iterdir()):
-            if e.name.startswith(OWN_PREFIX):
-                continue
-            if e.is_dir() and not e.is_symlink():
-                if (e / MARKER).is_file() and read_marker(e) is not None:
-                    out.extend(foreign_files(e))
-                else:
-                    walk(e)
-            elif e.relative_to(root).as_posix() not in listed:
-                out.append(e)
-
-    walk(root)
-    return out
+    files, nested = _walk(root)
+    out = [f for f in files if f.relative_to(root).as_posix() not in listed]
+    for n in nested:
+        out.extend(foreign_files(n))
+    return sorted(out)
 
 
 def _inside(a: Path, b: Path) -> bool:
