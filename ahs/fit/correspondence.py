@@ -127,6 +127,17 @@ class CorrespondenceConfig:
         repose_iterations: after the shape stages, LM iterations of a last pose stage
             (theta, corr) over every frame with the shape fixed, when frames were set
             aside, so that their poses are fitted to the final shape.
+        stop_move_mm: a stage stops when, for ``stop_patience`` accepted LM steps in a
+            row, no core vertex or rest joint moved by this much, nor the posed
+            joints of the median frame (mm; 0 = off): what the user takes away
+            stopped changing.  Measured on a 15-frame, 800-point fit (template
+            simulator, subject 104): the rest model was within 0.003 mm of its final
+            error after 8 of 28 accepted shape steps, later steps moving it by
+            0.01-0.2 mm each; ``ftol`` alone ran the stage on for 20 more steps.
+        stop_patience: see ``stop_move_mm``.
+        mu_min: LM's damping floor (:class:`ahs.fit.lm.LMConfig`).  Without one, a
+            long run of good steps drove mu to 1e-13, and the first rejected step cost
+            up to 9 wasted iterations of doubling.
     """
 
     energy: en.EnergyConfig = en.EnergyConfig()
@@ -144,6 +155,9 @@ class CorrespondenceConfig:
     screen_factor: float = 0.0
     screen_max_fraction: float = 0.5
     repose_iterations: int = 15
+    stop_move_mm: float = 0.1
+    stop_patience: int = 2
+    mu_min: float = 1e-6
 
     def __post_init__(self) -> None:
         if self.method not in ("lifted", "icp"):
@@ -288,6 +302,43 @@ def params_from_state(state: en.State, model: Any = None) -> FitParams:
     return FitParams(core=state.core.copy(), kappa=state.kappa.copy(), theta=state.theta.copy(), instance=inst)
 
 
+def _stopped_moving(model: Any, tol_m: float) -> Callable[[en.State, en.State], bool] | None:
+    """``(a, b) -> bool``: from state a to state b, no core vertex and no rest joint
+    moved by ``tol_m`` or more, nor did the posed joints of the median frame (None
+    when ``tol_m`` is 0).  The median, not the maximum, over frames: measured, one
+    frame of 15 (a side view) kept sliding a finger by 0.1-2.6 mm per step for 20
+    steps while the rest model and every other frame had settled."""
+    if not tol_m > 0:
+        return None
+    skel = model.skeleton
+    rest_theta = kin.identity_pose(model.n_bones)
+
+    def joints(st: en.State) -> np.ndarray:
+        """(1 + F, 2B, 3): rest joints, then each frame's posed joints."""
+        out = []
+        for th in (rest_theta, *st.theta):
+            h, t = kin.joint_positions(skel, th, st.kappa)
+            out.append(np.concatenate([h.points, t.points]))
+        return np.stack(out)
+
+    def moved_less(a: en.State, b: en.State) -> bool:
+        ja, jb = joints(a), joints(b)
+        move = np.abs(ja - jb).max(axis=(1, 2))
+        core = np.abs(a.core - b.core).max(initial=0.0)
+        posed = float(np.median(move[1:])) if len(move) > 1 else 0.0
+        return bool(max(core, move[0], posed) < tol_m)
+
+    return moved_less
+
+
+def _add_lm_timings(timings: dict[str, float], stage: str, res: Any) -> None:
+    """A stage's LM time split: ``stage_<name>_evaluate_s`` (residuals and Jacobians),
+    ``_solve_s`` (the damped system), ``_reproject_s`` (closest-point re-projection
+    after accepted steps); the iterations are the stage's entries of the history."""
+    for key, part in (("evaluate", "evaluate"), ("solve", "solve"), ("reproject", "post_step")):
+        timings[f"stage_{stage}_{key}_s"] = float(res.timings.get(part, 0.0))
+
+
 def _jsonable(entry: dict) -> dict:
     out = {}
     for k, v in entry.items():
@@ -386,11 +437,12 @@ class CorrespondenceFitter:
         prob = en.Problem(model, pts[idx], nrm[idx], frame_of[idx], F, cfg.energy, stage.unknowns, cfg.use_instances,
                           gaps, s_sil)
         lm_cfg = LMConfig(max_iterations=stage.max_iterations, time_budget_s=left, ftol=cfg.ftol,
-                          linear_solver=cfg.linear_solver)
+                          linear_solver=cfg.linear_solver, mu_min=cfg.mu_min, patience=cfg.stop_patience)
         post = self._reprojector(model, prob, pts[idx], nrm[idx], frame_of[idx], F)
         res = levenberg_marquardt(prob.evaluate, prob.retract, sub, lm_cfg, prob.layout.n_point_blocks, 2, cb, it0,
                                   {"stage": stage.name, "method": "lifted"}, post, prob.precond_blocks(),
-                                  lambda d, p=prob: p.clip_correspondence_step(d, cfg.max_uv_step))
+                                  lambda d, p=prob: p.clip_correspondence_step(d, cfg.max_uv_step),
+                                  _stopped_moving(model, cfg.stop_move_mm * 1e-3))
         fi, uv = state.face_idx.copy(), state.uv.copy()
         fi[idx], uv[idx] = res.state.face_idx, res.state.uv
         return res.state.replace(face_idx=fi, uv=uv), res
@@ -469,6 +521,7 @@ class CorrespondenceFitter:
                                                 cb, it_total)
                 it_total += res.iterations
                 reasons[stage.name] = res.reason
+                _add_lm_timings(timings, stage.name, res)
             else:
                 unknowns = tuple(u for u in stage.unknowns if u != "corr")
                 prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, unknowns, cfg.use_instances, gaps, sil)
@@ -510,6 +563,7 @@ class CorrespondenceFitter:
                                                 sil, left, cb, it_total)
                 it_total += res.iterations
                 reasons["repose"] = res.reason
+                _add_lm_timings(timings, "repose", res)
             timings["stage_repose"] = time.perf_counter() - ts
         # Final energy with every block (the same energy for both methods).
         final = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps,

@@ -852,6 +852,9 @@ class Problem:
                 blocks.append(blk)
             J = sp.vstack(blocks, format="csr")
             out["J"] = J
+            cm = self.column_map()
+            if cm is not None:
+                out["column_map"] = cm
             pr = [3 * np.arange(N)[:, None] + e3 + term_rows["data"].start]
             if cfg.lambda_norm > 0:
                 pr.append(3 * np.arange(N)[:, None] + e3 + term_rows["normals"].start)
@@ -954,18 +957,50 @@ class Problem:
         uvd *= scale[:, None]
         return d
 
-    def precond_blocks(self) -> list[np.ndarray]:
-        """Column sets for a block-Jacobi preconditioner: [core, kappa], then per frame [theta_f, inst_f]."""
+    def column_map(self) -> sp.csr_matrix | None:
+        """The change of variables LM solves in, or None: instances as offsets.
+
+        LM's state keeps the instance meshes V_f (so the data rows of a frame touch
+        only V_f, and J stays sparse), but the L2 term (lambda_L2 = 200) ties every
+        V_f to the core so tightly that in those coordinates the shape's common mode
+        (core and all instances moving together, seen only through the data) is badly
+        conditioned: CG with a block-Jacobi preconditioner took 130 iterations on the
+        15-frame problem.  LM therefore solves for ``(V_c, D_f = V_f - V_c, ...)``:
+        ``x = T x'`` with T the identity except ``dV_f = dV_c + dD_f``.  The undamped
+        step is the same; Marquardt's scaling is taken in the new coordinates.
+        Measured (15 frames x 800 points, one shape-stage system): 31 CG iterations
+        with :meth:`precond_blocks`' preconditioner, against 130.
+        """
         lay = self.layout
-        out = []
+        if not self.use_instances or "inst" not in lay.offsets or "core" not in lay.offsets:
+            return None
+        if getattr(self, "_column_map", None) is None:
+            n = lay.n
+            eye3M = np.arange(3 * self.M)
+            core = self._col("core", eye3M)
+            rows = [np.arange(n)] + [self._col("inst", eye3M, f) for f in range(self.F)]
+            cols = [np.arange(n)] + [core] * self.F
+            r, c = np.concatenate(rows), np.concatenate(cols)
+            self._column_map = sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+        return self._column_map
+
+    def precond_blocks(self) -> "BlockPreconditioner":
+        """CG's block-Jacobi preconditioner (in the coordinates of :meth:`column_map`):
+        the shared shape [core, kappa] factorised as one sparse block, each frame's pose
+        theta_f as a dense block, and each instance vertex's 3 offsets as a 3 x 3 block
+        (the L2 term makes the offsets nearly diagonal)."""
+        from ahs.fit.lm import BlockPreconditioner
+
+        lay = self.layout
         g = [self._col(b, np.arange(lay.sizes[b])) for b in ("core", "kappa") if b in lay.offsets]
-        if g:
-            out.append(np.concatenate(g))
-        for f in range(self.F):
-            parts = [self._col(b, np.arange(lay.per_frame[b]), f) for b in ("theta", "inst") if b in lay.offsets]
-            if parts:
-                out.append(np.concatenate(parts))
-        return out
+        sparse = (np.concatenate(g),) if g else ()
+        dense = []
+        if "theta" in lay.offsets:
+            dense.append(np.stack([self._col("theta", np.arange(self.P), f) for f in range(self.F)]))
+        if "inst" in lay.offsets:
+            dense.append(np.concatenate([self._col("inst", np.arange(3 * self.M), f).reshape(self.M, 3)
+                                         for f in range(self.F)]))
+        return BlockPreconditioner(sparse=sparse, dense=tuple(dense))
 
     def _add_sparse(self, co: _Coo, Jm: sp.spmatrix, block: str, frame: int = 0, row_offset: int = 0) -> None:
         cols = self._col(block, np.arange(Jm.shape[1]), frame)

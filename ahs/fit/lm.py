@@ -23,13 +23,22 @@ its 2 columns]) is PSD, ``P_p = Q_p^T Q_p`` (eigen-decomposition), and::
 
 which costs one sparse ``J^T J`` of the remaining columns.  S is solved with SuperLU
 (``splu``, symmetric-mode minimum-degree ordering) or with conjugate gradients and a
-block-Jacobi preconditioner (``linear_solver="cg"``; the blocks, e.g. one per frame,
-are factorised with splu; Jacobi on columns outside every block); the point unknowns
-follow by back-substitution.  Measured on the 15-frame x 500-point hand problem
-(38k reduced unknowns, 4.9M non-zeros in S, 2 cores): splu > 60 s (fill from the
-core and kappa columns that couple every frame), CG with Jacobi 68 iterations /
-3.9 s to rtol 1e-3, block-Jacobi (core+kappa, one block per frame) 20 iterations /
-4.0 s including 1.3 s of factorisation.  "auto" uses splu up to 8000 reduced unknowns.
+block-Jacobi preconditioner (``linear_solver="cg"``, :class:`BlockPreconditioner`:
+large blocks factorised with splu, small ones inverted densely in batches, Jacobi on
+columns outside every block); the point unknowns follow by back-substitution.
+"auto" uses splu up to 8000 reduced unknowns.
+
+Change of variables: ``evaluate`` may return a "column_map" T (identity on the point
+columns); LM then solves for ``delta'`` with ``delta = T delta'``, Marquardt's scaling
+taken in those coordinates.  S is formed in J's own coordinates (sparser rows) and
+transformed, ``T^T S T``.  The correspondence fitter uses it to solve for instance
+offsets instead of instance meshes (:meth:`ahs.fit.energy.Problem.column_map`).
+Measured on one shape-stage system of the 15-frame x 800-point hand problem (38k
+reduced unknowns, 4.8M non-zeros in S, 2 cores): splu > 60 s (fill from the core and
+kappa columns that couple every frame); instance meshes, block-Jacobi (core+kappa,
+one block per frame) 130 CG iterations to rtol 1e-3, 4.5 s for the whole solve;
+instance offsets with the fitter's preconditioner (core+kappa sparse, each frame's
+pose dense, each instance vertex 3 x 3) 31 iterations, 1.8 s (of it 0.9 s forming S).
 
 Damping and acceptance
 ----------------------
@@ -41,7 +50,8 @@ least squares problems", 2004, eq. 3.16): with gain ratio
 (robust kernel, re-solved ARAP rotations, walked correspondences).  A trial with a
 non-finite energy or step is rejected and the damping increased.
 
-Stopping: relative energy decrease of an accepted step below ``ftol``; gradient
+Stopping: relative energy decrease of an accepted step below ``ftol``; the unknowns
+that matter stopped moving (``converged``, ``patience`` accepted steps in a row); gradient
 ``|J^T r|_inf`` below ``gtol``; step norm below ``xtol``; ``max_iterations`` (each
 trial step, accepted or not, is one iteration); ``time_budget_s``; damping above
 ``1e16`` (no progress possible).
@@ -81,6 +91,12 @@ class LMConfig:
         max_rejections: stop after this many consecutive rejected steps (0: never); for
             energies that are only piecewise smooth (render-and-compare: visibility),
             where rejections at growing damping mean the noise floor is reached.
+        patience: accepted steps in a row that must satisfy ``converged`` (see
+            :func:`levenberg_marquardt`) before it stops.
+        mu_min: floor of the damping after an accepted step.  After a long run of
+            good steps Nielsen's rule drives mu to ~1e-13; the first rejected step
+            then costs many doublings (each one a wasted iteration) before the damping
+            means anything again.
     """
 
     max_iterations: int = 50
@@ -94,6 +110,8 @@ class LMConfig:
     cg_rtol: float = 1e-3
     cg_maxiter: int = 500
     max_rejections: int = 0
+    mu_min: float = 0.0
+    patience: int = 2
 
     def __post_init__(self) -> None:
         if self.linear_solver not in ("splu", "cg", "auto"):
@@ -103,7 +121,9 @@ class LMConfig:
 @dataclass
 class LMResult:
     """Attributes: state, energy, terms (last evaluation), iterations, n_accepted,
-    reason (why it stopped), history (one dict per iteration), timings."""
+    reason (why it stopped), history (one dict per iteration), timings (s: "evaluate"
+    (residuals and Jacobians), "solve" (the damped linear system, change of variables
+    and damping scale included), "post_step", "total")."""
 
     state: Any
     energy: float
@@ -147,27 +167,77 @@ def _splu(A: sp.spmatrix):
                      options=dict(SymmetricMode=True))
 
 
-def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig, blocks: list[np.ndarray] | None = None) -> np.ndarray:
+@dataclass(frozen=True)
+class BlockPreconditioner:
+    """Where a block-Jacobi preconditioner of the reduced system puts its blocks.
+
+    Attributes:
+        sparse: column sets whose diagonal block is factorised with sparse LU (large,
+            coupled blocks: the shared shape).
+        dense: (G, b) arrays of column groups, each group's b x b diagonal block
+            inverted densely, all G of an array in one batch (small blocks: a frame's
+            pose, one vertex's 3 coordinates).
+    Columns in no block get Jacobi (the inverse diagonal).
+    """
+
+    sparse: tuple[np.ndarray, ...] = ()
+    dense: tuple[np.ndarray, ...] = ()
+
+
+def _dense_blocks(S: sp.csr_matrix, G: np.ndarray) -> np.ndarray:
+    """(g, b, b) diagonal blocks of S on the column groups G (g, b)."""
+    g, b = G.shape
+    r = np.broadcast_to(G[:, :, None], (g, b, b)).ravel()
+    c = np.broadcast_to(G[:, None, :], (g, b, b)).ravel()
+    return np.asarray(S[r, c]).reshape(g, b, b)
+
+
+def _preconditioner(S: sp.csr_matrix, spec: BlockPreconditioner) -> Callable[[np.ndarray], np.ndarray]:
+    covered = np.zeros(S.shape[0], dtype=bool)
+    facs = []
+    for blk in spec.sparse:
+        covered[blk] = True
+        facs.append(_splu(S[blk][:, blk]))
+    invs = []
+    for G in spec.dense:
+        covered[G.ravel()] = True
+        B = _dense_blocks(S, G)
+        # A damped normal-matrix block is SPD; pinv guards a (numerically) singular one.
+        try:
+            invs.append(np.linalg.inv(B))
+        except np.linalg.LinAlgError:
+            invs.append(np.linalg.pinv(B))
+    rest = np.flatnonzero(~covered)
+    drest = S.diagonal()[rest]
+
+    def prec(v: np.ndarray) -> np.ndarray:
+        out = np.empty_like(v)
+        for blk, lu in zip(spec.sparse, facs):
+            out[blk] = lu.solve(v[blk])
+        for G, Bi in zip(spec.dense, invs):
+            out[G] = np.einsum("gij,gj->gi", Bi, v[G])
+        out[rest] = v[rest] / drest
+        return out
+
+    return prec
+
+
+def _as_spec(blocks: "list[np.ndarray] | BlockPreconditioner | None") -> BlockPreconditioner | None:
+    if blocks is None or isinstance(blocks, BlockPreconditioner):
+        return blocks
+    return BlockPreconditioner(sparse=tuple(blocks)) if len(blocks) else None
+
+
+def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig,
+               blocks: "list[np.ndarray] | BlockPreconditioner | None" = None) -> np.ndarray:
     solver = cfg.linear_solver
     if solver == "auto":
         solver = "splu" if S.shape[0] <= cfg.auto_direct_max else "cg"
     if solver == "cg":
         S = S.tocsr()
-        if blocks:
-            covered = np.zeros(S.shape[0], dtype=bool)
-            facs = []
-            for blk in blocks:
-                covered[blk] = True
-                facs.append(_splu(S[blk][:, blk]))
-            rest = np.flatnonzero(~covered)
-            drest = S.diagonal()[rest]
-
-            def prec(v):
-                out = np.empty_like(v)
-                for blk, lu in zip(blocks, facs):
-                    out[blk] = lu.solve(v[blk])
-                out[rest] = v[rest] / drest
-                return out
+        spec = _as_spec(blocks)
+        if spec is not None:
+            prec = _preconditioner(S, spec)
         else:
             d = S.diagonal()
 
@@ -179,6 +249,19 @@ def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig, blocks: list[np.nda
     return _splu(S).solve(b)
 
 
+def _split_columns(J: sp.csr_matrix, n1: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """``J[:, :n1], J[:, n1:]`` of a csr matrix in one pass over its entries (slicing
+    columns of a csr matrix through csc costs two conversions of all of J)."""
+    keep = J.indices < n1
+    cs = np.concatenate([[0], np.cumsum(keep)])
+    ip1 = cs[J.indptr]
+    ip2 = J.indptr - ip1
+    J1 = sp.csr_matrix((J.data[keep], J.indices[keep], ip1), shape=(J.shape[0], n1))
+    drop = ~keep
+    J2 = sp.csr_matrix((J.data[drop], J.indices[drop] - n1, ip2), shape=(J.shape[0], J.shape[1] - n1))
+    return J1, J2
+
+
 def solve_damped(
     J: sp.csr_matrix,
     g: np.ndarray,
@@ -188,25 +271,36 @@ def solve_damped(
     n_point_blocks: int = 0,
     point_rows: np.ndarray | None = None,
     block: int = 2,
-    precond_blocks: list[np.ndarray] | None = None,
+    precond_blocks: "list[np.ndarray] | BlockPreconditioner | None" = None,
+    column_map: sp.csr_matrix | None = None,
 ) -> np.ndarray:
     """Solve ``(J^T J + mu diag(D)) delta = -g``, eliminating point blocks if any.
 
     Args:
         J: csr (R, n); g: (n,) = J^T r; D: (n,) damping scale.
         n_point_blocks, point_rows (N, k), block: see the module docstring.
-        precond_blocks: column index sets (of the non-point columns) for CG's
-            block-Jacobi preconditioner.
+        precond_blocks: CG's block-Jacobi preconditioner on the non-point columns: a
+            :class:`BlockPreconditioner`, or a list of column sets (sparse blocks).
+        column_map: optional (n, n) T, identity on the point columns: solve in the
+            coordinates ``delta = T delta'`` instead, i.e. ``(T^T J^T J T + mu diag(D))
+            delta' = -g`` with g and D given in those coordinates (``T^T J^T r`` and the
+            column norms of ``J T``); returns delta'.  The reduced matrix is formed in
+            J's own coordinates (its rows are sparser there) and then transformed.
     """
     n = J.shape[1]
     npb = n_point_blocks * block
     if npb == 0:
-        S = (J.T @ J).tocsr() + sp.diags(mu * D)
-        return _solve_sym(S, -g, cfg, precond_blocks)
+        A = (J.T @ J).tocsr()
+        if column_map is not None:
+            A = (column_map.T @ A @ column_map).tocsr()
+        return _solve_sym(A + sp.diags(mu * D), -g, cfg, precond_blocks)
     n1 = n - npb
-    Jc = J.tocsc()
-    J1 = Jc[:, :n1].tocsr()
-    J2 = Jc[:, n1:].tocsr()
+    T1 = None
+    if column_map is not None:
+        T1 = column_map[:n1][:, :n1].tocsr()
+        if column_map[n1:].nnz != npb:
+            raise ValueError("column_map must be the identity on the point columns")
+    J1, J2 = _split_columns(J.tocsr(), n1)
     N, k = point_rows.shape
     T = _point_blocks(J2, point_rows, block)
     D2 = D[n1:].reshape(N, block)
@@ -227,11 +321,14 @@ def solve_damped(
     other = np.ones(J.shape[0], dtype=bool)
     other[rows_flat] = False
     J1o = J1[np.flatnonzero(other)]
-    S = (J1t.T @ J1t + J1o.T @ J1o).tocsr() + sp.diags(mu * D[:n1])
+    S = (J1t.T @ J1t + J1o.T @ J1o).tocsr()
     y = np.einsum("pki,pij,pj->pk", T, Ki, g2)
-    rhs = -g1 + J1p.T @ y.ravel()
-    d1 = _solve_sym(S, rhs, cfg, precond_blocks)
-    z = (J1p @ d1).reshape(N, k)
+    By = J1p.T @ y.ravel()
+    if T1 is not None:
+        S = (T1.T @ S @ T1).tocsr()
+        By = T1.T @ By
+    d1 = _solve_sym(S + sp.diags(mu * D[:n1]), -g1 + By, cfg, precond_blocks)
+    z = (J1p @ (d1 if T1 is None else T1 @ d1)).reshape(N, k)
     d2 = np.einsum("pij,pj->pi", Ki, -g2 - np.einsum("pki,pk->pi", T, z))
     return np.concatenate([d1, d2.ravel()])
 
@@ -274,6 +371,7 @@ def levenberg_marquardt(
     post_step: Callable[[Any], Any] | None = None,
     precond_blocks: list[np.ndarray] | None = None,
     clip_step: Callable[[np.ndarray], np.ndarray] | None = None,
+    converged: Callable[[Any, Any], bool] | None = None,
 ) -> LMResult:
     """Minimise ``|r|^2`` by Levenberg-Marquardt.
 
@@ -298,12 +396,16 @@ def levenberg_marquardt(
         clip_step: optional ``delta -> delta`` applied to the solved step before it is
             tried (e.g. a per-point trust region on the correspondences); the predicted
             decrease is that of the clipped step, so the gain ratio stays exact.
+        converged: optional ``(previous state, new state) -> bool`` after each
+            accepted step: the unknowns that matter stopped moving.  LM stops
+            ("converged") after ``config.patience`` accepted steps in a row for which
+            it holds (rejected steps neither count nor break the run).
 
     Returns:
         :class:`LMResult`.
     """
     t0 = time.perf_counter()
-    tim = {"evaluate": 0.0, "solve": 0.0}
+    tim = {"evaluate": 0.0, "solve": 0.0, "post_step": 0.0}
     ta = time.perf_counter()
     ev = evaluate(state, True)
     tim["evaluate"] += time.perf_counter() - ta
@@ -313,6 +415,7 @@ def levenberg_marquardt(
     reason = "max_iterations"
     n_acc = 0
     n_rej = 0
+    streak = 0
     it = 0
     if not math.isfinite(E):
         raise FloatingPointError("the starting energy is not finite")
@@ -320,24 +423,28 @@ def levenberg_marquardt(
         if time.perf_counter() - t0 > config.time_budget_s:
             reason, it = "time_budget", it - 1
             break
+        ts = time.perf_counter()
         J, r = ev["J"], ev["r"]
         matrix_free = isinstance(J, spla.LinearOperator)
+        Tm = None if matrix_free else ev.get("column_map")
         g = J.rmatvec(r) if matrix_free else J.T @ r
+        if Tm is not None:
+            g = Tm.T @ g
         if np.max(np.abs(g), initial=0.0) < config.gtol:
             reason, it = "gradient", it - 1
             break
         if matrix_free:
             D = np.asarray(ev["jtj_diag"], dtype=np.float64).copy()
         else:
-            D = np.asarray(J.multiply(J).sum(axis=0)).ravel()
+            Jw = J if Tm is None else (J @ Tm).tocsr()
+            D = np.asarray(Jw.multiply(Jw).sum(axis=0)).ravel()
         D = np.maximum(D, 1e-12 * max(D.max(initial=0.0), 1e-300))
-        ts = time.perf_counter()
         try:
             if matrix_free:
                 delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
             else:
                 delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
-                                     precond_blocks)
+                                     ev.get("block_preconditioner", precond_blocks), Tm)
         except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             if isinstance(exc, ValueError) and "point" in str(exc):
                 raise
@@ -345,11 +452,13 @@ def levenberg_marquardt(
         tim["solve"] += time.perf_counter() - ts
         accepted = False
         E_new = math.nan
+        if Tm is not None:
+            delta = Tm @ delta
         if clip_step is not None and np.all(np.isfinite(delta)):
             delta = clip_step(delta)
         if np.all(np.isfinite(delta)):
             Jd = J.matvec(delta) if matrix_free else J @ delta
-            pred = -2.0 * float(delta @ g) - float(Jd @ Jd)
+            pred = -2.0 * float(Jd @ r) - float(Jd @ Jd)
             ta = time.perf_counter()
             cand = retract(state, delta)
             ev_new = evaluate(cand, False)
@@ -361,14 +470,18 @@ def levenberg_marquardt(
         step = float(np.linalg.norm(delta)) if np.all(np.isfinite(delta)) else math.inf
         n_rej = 0 if accepted else n_rej + 1
         if accepted:
-            mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), config.mu_min)
             nu = 2.0
             dec = E - E_new
+            prev_state = state
             state, E = cand, E_new
             n_acc += 1
             ta = time.perf_counter()
             if post_step is not None:
                 state = post_step(state)
+                tp = time.perf_counter()
+                tim["post_step"] += tp - ta
+                ta = tp
             ev = evaluate(state, True)
             E_post = float(ev["r"] @ ev["r"])
             if math.isfinite(E_post) and E_post <= E:
@@ -396,6 +509,11 @@ def levenberg_marquardt(
         if accepted and dec < config.ftol * E:
             reason = "ftol"
             break
+        if accepted and converged is not None:
+            streak = streak + 1 if converged(prev_state, state) else 0
+            if streak >= config.patience:
+                reason = "converged"
+                break
         if accepted and step < config.xtol:
             reason = "xtol"
             break

@@ -1,0 +1,167 @@
+"""The damped linear solve of LM: change of variables, block preconditioner, stopping rules.
+
+Every fast path is checked against a dense solve of the same normal equations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from ahs.fit import correspondence as corr
+from ahs.fit import energy as en
+from ahs.fit import lm
+from ahs.model.hand import load_hand
+
+from test_energy import small_problem  # noqa: E402 - tests/fit is on the path (rootdir conftest)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return load_hand("left")
+
+
+def _direct_step(J: sp.csr_matrix, g: np.ndarray, mu: float, D: np.ndarray) -> np.ndarray:
+    """The damped step by one sparse LU of the whole normal matrix (no elimination)."""
+    import scipy.sparse.linalg as spla
+
+    A = (J.T @ J + sp.diags(mu * D)).tocsc()
+    return spla.splu(A).solve(-g)
+
+
+def _problem_system(hand, rng):
+    prob, st = small_problem(hand, rng, use_instances=True, F=2, n=30)
+    ev = prob.evaluate(st, True)
+    return prob, st, ev
+
+
+def test_the_column_map_turns_instances_into_offsets_of_the_core(hand, rng):
+    prob, st, ev = _problem_system(hand, rng)
+    T = ev["column_map"]
+    lay = prob.layout
+    # Moving the core alone in the new coordinates moves every instance with it.
+    d = np.zeros(lay.n)
+    o = lay.offsets["core"]
+    d[o : o + lay.sizes["core"]] = rng.standard_normal(lay.sizes["core"])
+    x = T @ d
+    new = prob.retract(st, 1e-4 * x)
+    np.testing.assert_allclose(new.inst - st.inst, (new.core - st.core)[None].repeat(prob.F, 0), atol=1e-15)
+    # ... so the L2 rows (V_f - V_c) do not depend on the core there.
+    Jw = (ev["J"] @ T).tocsc()
+    l2 = ev["term_rows"]["l2"]
+    n_inst_rows = prob.F * 3 * prob.M
+    core_cols = Jw[:, o : o + lay.sizes["core"]].tocsr()[l2.start : l2.start + n_inst_rows]
+    assert core_cols.nnz == 0 or np.abs(core_cols.data).max() < 1e-9
+    # Without instances there is nothing to map.
+    p2, _ = small_problem(hand, rng, use_instances=False, F=2, n=30)
+    assert p2.column_map() is None
+
+
+def test_the_step_in_offset_coordinates_solves_the_same_normal_equations(hand, rng):
+    prob, st, ev = _problem_system(hand, rng)
+    J, r, T = ev["J"], ev["r"], ev["column_map"]
+    Jw = (J @ T).tocsr()
+    g = Jw.T @ r
+    D = np.asarray(Jw.multiply(Jw).sum(axis=0)).ravel() + 1e-9
+    mu = 1e-3
+    ref = _direct_step(Jw, g, mu, D)
+    npb, rows, spec = prob.layout.n_point_blocks, ev["point_rows"], prob.precond_blocks()
+    for solver in ("splu", "cg"):
+        cfg = lm.LMConfig(linear_solver=solver, cg_rtol=1e-12, cg_maxiter=5000)
+        got = lm.solve_damped(J, g, mu, D, cfg, npb, rows, 2, spec, T)
+        np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-7 * np.abs(ref).max(), err_msg=solver)
+    # Nearly undamped, the model's change J delta of the original unknowns is the same
+    # in either coordinates (only Marquardt's scaling differs).
+    D0 = np.asarray(J.multiply(J).sum(axis=0)).ravel() + 1e-9
+    direct = lm.LMConfig(linear_solver="splu")
+    a = T @ lm.solve_damped(J, g, 1e-10, D, direct, npb, rows, 2, spec, T)
+    b = lm.solve_damped(J, J.T @ r, 1e-10, D0, direct, npb, rows, 2, spec)
+    np.testing.assert_allclose(J @ a, J @ b, rtol=1e-4, atol=1e-4 * np.abs(J @ b).max())
+
+
+def test_the_block_preconditioner_is_the_inverse_of_its_blocks(rng):
+    n = 20
+    A = rng.standard_normal((40, n))
+    S = sp.csr_matrix(A.T @ A + np.eye(n))
+    spec = lm.BlockPreconditioner(sparse=(np.array([0, 1, 2, 3, 4]),),
+                                  dense=(np.array([[5, 6, 7], [8, 9, 10]]), np.array([[11, 12], [13, 14]])))
+    prec = lm._preconditioner(S, spec)
+    Sd = S.toarray()
+    Minv = np.zeros((n, n))
+    for blk in [np.arange(5), np.arange(5, 8), np.arange(8, 11), np.array([11, 12]), np.array([13, 14])]:
+        Minv[np.ix_(blk, blk)] = np.linalg.inv(Sd[np.ix_(blk, blk)])
+    for i in range(15, n):  # in no block: Jacobi
+        Minv[i, i] = 1.0 / Sd[i, i]
+    v = rng.standard_normal(n)
+    np.testing.assert_allclose(prec(v), Minv @ v, rtol=1e-10)
+
+
+def test_the_damping_floor_holds_after_good_steps():
+    # A linear problem: every step is perfect (rho = 1), so Nielsen's rule divides mu by 3 each time.
+    A = sp.csr_matrix(np.array([[2.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
+    b = np.array([1.0, 2.0, 3.0])
+
+    def evaluate(x, jac):
+        out = {"r": A @ x - b}
+        if jac:
+            out["J"] = A
+        return out
+
+    res = lm.levenberg_marquardt(evaluate, lambda x, d: x + d, np.array([50.0, -40.0]),
+                                 lm.LMConfig(max_iterations=12, ftol=0, mu0=1e-2, mu_min=1e-4), callback=None)
+    assert min(h["mu"] for h in res.history) == pytest.approx(1e-4)
+
+
+def test_converged_stops_after_patience_accepted_steps_in_a_row():
+    A = sp.csr_matrix(np.eye(2))
+    b = np.array([1.0, 2.0])
+
+    def evaluate(x, jac):
+        out = {"r": A @ x - b}
+        if jac:
+            out["J"] = A
+        return out
+
+    calls = []
+
+    def converged(a, b_):
+        calls.append(np.abs(a - b_).max())
+        return np.abs(a - b_).max() < 1e-3
+
+    res = lm.levenberg_marquardt(evaluate, lambda x, d: x + d, np.array([5.0, 5.0]),
+                                 lm.LMConfig(max_iterations=100, ftol=0, mu0=1.0, patience=3), callback=None,
+                                 converged=converged)
+    assert res.reason == "converged"
+    moves = np.array(calls)
+    # It stopped exactly at the third small move in a row.
+    assert np.all(moves[-3:] < 1e-3) and (len(moves) == 3 or moves[-4] >= 1e-3)
+
+
+def test_stopped_moving_uses_the_rest_model_and_the_median_frame(hand, rng):
+    prob, st = small_problem(hand, rng, use_instances=True, F=3, n=10)
+    rule = corr._stopped_moving(hand, 1e-4)
+    assert corr._stopped_moving(hand, 0.0) is None
+    assert rule(st, st)
+    # One frame's pose sliding does not keep the stage running; the median frame's does.
+    th = st.theta.copy()
+    th[0, 3] += 1e-2
+    assert rule(st, st.replace(theta=th))
+    th[1, 3] += 1e-2
+    assert not rule(st, st.replace(theta=th))
+    # A core vertex or a bone length moving does.
+    core = st.core.copy()
+    core[5, 1] += 2e-4
+    assert not rule(st, st.replace(core=core))
+    kappa = st.kappa.copy()
+    kappa[3] *= 1.01
+    assert not rule(st, st.replace(kappa=kappa))
+
+
+def test_point_columns_of_a_column_map_must_be_the_identity(rng):
+    A = sp.csr_matrix(rng.standard_normal((6, 4)))
+    T = sp.csr_matrix(np.array([[1.0, 0, 0, 0], [1, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]))
+    with pytest.raises(ValueError, match="identity on the point columns"):
+        lm.solve_damped(A, np.ones(4), 1e-3, np.ones(4), lm.LMConfig(), 1, np.arange(6).reshape(1, 6), 2,
+                        None, T)
+    assert en.BLOCKS[-1] == "corr"  # the point unknowns are the last columns
