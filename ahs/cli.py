@@ -140,6 +140,23 @@ def _build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--steps", type=int, default=600, help="ensemble steps of the timed run (default 600)")
     bs.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
     bs.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
+    bf = bsub.add_parser("fit", help="a whole personalisation fit of a simulated sequence: time per stage and "
+                                     "per LM iteration, and the accuracy reached")
+    bf.add_argument("--frames", type=int, nargs="+", default=[15, 5], metavar="N",
+                    help="frame counts, each simulated and fitted on its own, the larger first (default 15 5)")
+    bf.add_argument("--method", default="both", choices=("correspondence", "render", "both"),
+                    help="the fit timed, as ahs fit --method (default both)")
+    bf.add_argument("--simulator", default="reference", choices=("reference", "template"),
+                    help="reference: an independent hand (default); template: the fitter's own model")
+    bf.add_argument("--subject-seed", type=int, default=900, help="seed of the subject's hand shape (default 900)")
+    bf.add_argument("--motion-seed", type=int, default=900, help="seed of the motion (default 900)")
+    bf.add_argument("--config", type=Path, default=None, help="a TOML file of fit settings, as ahs fit --config")
+    bf.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one fit setting, as ahs fit --set, e.g. data.n_points=100 (repeatable)")
+    bf.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="keep the sequences and fits in DIR (a new or empty folder; default: a temporary one)")
+    bf.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    bf.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
 
     d = sub.add_parser("demo", help="the main job: experiments/quickstart.toml (simulate, fit, sample, report)")
     d.add_argument("--outputs", type=Path, default=Path("outputs"), help="outputs root (default outputs/)")
@@ -322,6 +339,17 @@ def _bench_render(args: argparse.Namespace) -> int:
     return main_render(args)
 
 
+def _bench_fit(args: argparse.Namespace) -> int:
+    from ahs.bench import main_fit
+    from ahs.fit.run import load_fit_config
+
+    if any(not 1 <= n <= 1000 for n in args.frames):
+        raise InputError("--frames: each frame count must be between 1 and 1000")
+    load_fit_config(args.config, args.overrides)  # bad settings fail before any work
+    _check_bench_json(args)
+    return main_fit(args)
+
+
 def _check_bench_json(args: argparse.Namespace) -> None:
     from ahs.bench import BENCH_FORMAT
     from ahs.io.outputs import check_file_output
@@ -352,6 +380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("demo", None): _demo,
         ("bench", "render"): _bench_render,
         ("bench", "sample"): _bench_sample,
+        ("bench", "fit"): _bench_fit,
         ("sample", None): _sample,
     }
     key = (args.command, getattr(args, "model_command", None) or getattr(args, "bench_command", None))
