@@ -76,18 +76,25 @@ __all__ = ["Stage", "CorrespondenceConfig", "CorrespondenceFitter", "closest_cor
 
 @dataclass(frozen=True)
 class Stage:
-    """One stage of the schedule: which unknown blocks move and for how many LM iterations."""
+    """One stage of the schedule: which unknown blocks move, for how many LM iterations,
+    and on how many points per frame (``points``, an evenly spread subset of each
+    frame's points; 0 = all of them)."""
 
     name: str
     unknowns: tuple[str, ...]
     max_iterations: int
+    points: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "unknowns": list(self.unknowns), "max_iterations": self.max_iterations}
+        return {"name": self.name, "unknowns": list(self.unknowns), "max_iterations": self.max_iterations,
+                "points": self.points}
 
 
+#: The pose stage fits 200 points per frame: a pose has 63 unknowns per frame, and a
+#: quarter of the points costs a quarter of the time.  Measured on the 15-frame,
+#: 800-point fit of template-simulator subject 104 (see :class:`CorrespondenceConfig`).
 _DEFAULT_STAGES = (
-    Stage("pose", ("theta", "corr"), 20),
+    Stage("pose", ("theta", "corr"), 20, points=200),
     Stage("shape", ("core", "kappa", "theta", "inst", "corr"), 60),
 )
 
@@ -189,7 +196,8 @@ class CorrespondenceConfig:
             kw["energy"] = en.EnergyConfig.from_dict(kw["energy"])
         if "stages" in kw:
             kw["stages"] = tuple(
-                s if isinstance(s, Stage) else Stage(s["name"], tuple(s["unknowns"]), int(s["max_iterations"]))
+                s if isinstance(s, Stage) else Stage(s["name"], tuple(s["unknowns"]), int(s["max_iterations"]),
+                                                     int(s.get("points", 0)))
                 for s in kw["stages"]
             )
         for k in ("time_budget_s", "reproject_sigmas", "max_uv_step"):
@@ -300,6 +308,25 @@ def params_from_state(state: en.State, model: Any = None) -> FitParams:
                 _, A = _blend(model, state.core, state.theta[f], state.kappa)
                 inst[f] = np.einsum("mij,mj->mi", A, d)
     return FitParams(core=state.core.copy(), kappa=state.kappa.copy(), theta=state.theta.copy(), instance=inst)
+
+
+def stage_points(frame_of: np.ndarray, keep: np.ndarray, points: int) -> np.ndarray:
+    """Indices of the points a stage fits: those of the frames in ``keep`` (F,) bool,
+    at most ``points`` per frame (0: all), evenly spread over each frame's list.
+
+    Args:
+        frame_of: (N,) frame of each point, grouped by frame.
+    """
+    idx = np.flatnonzero(keep[frame_of])
+    if points <= 0:
+        return idx
+    out = []
+    for f in np.unique(frame_of[idx]):
+        fi = idx[frame_of[idx] == f]
+        if len(fi) > points:
+            fi = fi[np.unique(np.round(np.linspace(0, len(fi) - 1, points)).astype(np.int64))]
+        out.append(fi)
+    return np.concatenate(out) if out else idx
 
 
 def _stopped_moving(model: Any, tol_m: float) -> Callable[[en.State, en.State], bool] | None:
@@ -428,10 +455,20 @@ class CorrespondenceFitter:
     def _lifted_stage(self, model: Any, stage: Stage, state: en.State, pts: np.ndarray, nrm: np.ndarray,
                       frame_of: np.ndarray, keep: np.ndarray, F: int, gaps: np.ndarray,
                       sil: en.Silhouettes | None, left: float, cb: Callable, it0: int) -> tuple[en.State, Any]:
-        """One lifted LM stage on the points of the frames in ``keep`` (F,) bool; the
-        correspondences of the other points are carried through unchanged."""
+        """One lifted LM stage on the points of the frames in ``keep`` (F,) bool (at most
+        ``stage.points`` per frame); the correspondences of the other points are carried
+        through unchanged, and marked stale in ``self._fresh``: a later stage that uses
+        them starts them from closest points on the surface it starts from."""
         cfg = self.config
-        idx = np.flatnonzero(keep[frame_of])
+        idx = stage_points(frame_of, keep, stage.points)
+        stale = idx[~self._fresh[idx]]
+        if len(stale):
+            fi_s, uv_s = self._correspondences(model, pts[stale], frame_of[stale], F, state)
+            fi, uv = state.face_idx.copy(), state.uv.copy()
+            fi[stale], uv[stale] = fi_s, uv_s
+            state = state.replace(face_idx=fi, uv=uv)
+        self._fresh[:] = False
+        self._fresh[idx] = True
         sub = state.replace(face_idx=state.face_idx[idx], uv=state.uv[idx])
         s_sil = None if sil is None else dataclasses.replace(sil, usable=sil.usable & keep)
         prob = en.Problem(model, pts[idx], nrm[idx], frame_of[idx], F, cfg.energy, stage.unknowns, cfg.use_instances,
@@ -494,6 +531,7 @@ class CorrespondenceFitter:
         reasons = {}
         it_total = 0
         self._n_reprojected = 0
+        self._fresh = np.ones(len(pts), bool)
         t_fit = time.perf_counter()
 
         def cb(entry):
@@ -565,6 +603,13 @@ class CorrespondenceFitter:
                 reasons["repose"] = res.reason
                 _add_lm_timings(timings, "repose", res)
             timings["stage_repose"] = time.perf_counter() - ts
+        if cfg.method == "lifted" and not self._fresh.all():
+            # Points a last stage left out get closest points on the final surface.
+            stale = np.flatnonzero(~self._fresh)
+            fi_s, uv_s = self._correspondences(model, pts[stale], frame_of[stale], F, state)
+            fi, uv = state.face_idx.copy(), state.uv.copy()
+            fi[stale], uv[stale] = fi_s, uv_s
+            state = state.replace(face_idx=fi, uv=uv)
         # Final energy with every block (the same energy for both methods).
         final = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps,
                            sil).evaluate(state, False)

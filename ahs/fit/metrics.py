@@ -23,6 +23,8 @@ metres), in the order of ``data.frames``.
 
 from __future__ import annotations
 
+import copy
+
 import json
 import math
 from collections.abc import Sequence as Seq
@@ -390,6 +392,34 @@ def _unavailable(out: dict[str, Any], part: str, where: Path, why: str, keys: bo
                   + (" (null)" if keys else " for those frames"), stacklevel=3)
 
 
+_BASELINE_CACHE: dict[tuple[str, str], tuple[dict[str, Any], dict[str, Any]]] = {}
+
+
+def _baseline_rest_errors(template: RestModel, true: tuple[np.ndarray, np.ndarray]
+                          ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """:func:`rest_errors` of the template, rigidly and with the best scale, against the
+    true rest surface; remembered by content (``both`` and studies score several fits
+    of one sequence against the same baselines: two ICP runs of ~2.5 s each saved)."""
+    import hashlib
+
+    def digest(*arrays: np.ndarray) -> str:
+        h = hashlib.sha1()
+        for a in arrays:
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    tv, tf = template.surface
+    fr = [] if template.frame is None else [np.asarray(template.frame.wrist), np.asarray(template.frame.axis)]
+    key = (digest(tv, tf, *fr), digest(*true))
+    if key not in _BASELINE_CACHE:
+        if len(_BASELINE_CACHE) >= 8:
+            _BASELINE_CACHE.pop(next(iter(_BASELINE_CACHE)))
+        _BASELINE_CACHE[key] = (rest_errors(template.surface, template.frame, true),
+                                rest_errors(template.surface, template.frame, true, scale=True))
+    plain, scaled = _BASELINE_CACHE[key]
+    return copy.deepcopy(plain), copy.deepcopy(scaled)
+
+
 def gt_metrics(
     surfaces: Seq[Mesh],
     joints: tuple[npt.ArrayLike, npt.ArrayLike] | None,
@@ -499,8 +529,8 @@ def gt_metrics(
                            "fit_to_true": r["model_to_true"], "true_to_fit": r["true_to_model"],
                            **{k: r[k] for k in ("mean_mm", "size_mm", "transform") if k in r}}
             if template is not None:
-                baselines["template"] = {"rest": rest_errors(template.surface, template.frame, tm)}
-                scaled = rest_errors(template.surface, template.frame, tm, scale=True)
+                plain, scaled = _baseline_rest_errors(template, tm)
+                baselines["template"] = {"rest": plain}
                 baselines["scaled_template"] = {"scale": scaled["scale"], "rest": scaled}
     if joints is not None:
         fit_len = bone_lengths_mm(*joints)

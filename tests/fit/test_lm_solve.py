@@ -165,3 +165,22 @@ def test_point_columns_of_a_column_map_must_be_the_identity(rng):
         lm.solve_damped(A, np.ones(4), 1e-3, np.ones(4), lm.LMConfig(), 1, np.arange(6).reshape(1, 6), 2,
                         None, T)
     assert en.BLOCKS[-1] == "corr"  # the point unknowns are the last columns
+
+
+def test_stage_points_are_an_evenly_spread_subset_of_each_kept_frame():
+    frame_of = np.repeat(np.arange(3), [10, 4, 7])
+    keep = np.array([True, True, False])
+    idx = corr.stage_points(frame_of, keep, 5)
+    assert set(frame_of[idx]) == {0, 1}
+    first = idx[frame_of[idx] == 0]
+    np.testing.assert_array_equal(first, [0, 2, 4, 7, 9])  # spread from the first to the last
+    np.testing.assert_array_equal(idx[frame_of[idx] == 1], np.arange(10, 14))  # fewer than 5: all
+    np.testing.assert_array_equal(corr.stage_points(frame_of, keep, 0), np.arange(14))
+
+
+def test_a_stage_point_count_survives_the_config_round_trip():
+    cfg = corr.CorrespondenceConfig(stages=(corr.Stage("pose", ("theta", "corr"), 5, points=123),))
+    back = corr.CorrespondenceConfig.from_dict(cfg.to_dict())
+    assert back.stages[0].points == 123 and back == cfg
+    old = {"stages": [{"name": "pose", "unknowns": ["theta", "corr"], "max_iterations": 5}]}
+    assert corr.CorrespondenceConfig.from_dict(old).stages[0].points == 0  # configs written before it
