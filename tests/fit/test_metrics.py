@@ -276,3 +276,31 @@ def test_a_known_bone_length_change_is_recovered_per_bone_and_digit(tmp_path):
     assert out["bones"]["digits_mm"]["index"] == pytest.approx(expected[index].sum(), abs=1e-9)
     assert out["template_bone_length_mae_mm"] == 0.0
     assert "rest" not in out and "rest_mean_mm" not in out  # no rest surface given: not scored
+
+
+def test_the_template_baselines_are_scored_once_per_true_surface(tmp_path, monkeypatch):
+    from ahs.fit.result import template_rest_model
+    from ahs.model.hand import load_hand
+
+    tmpl = template_rest_model(load_hand("left"), level=2)
+    V, F = tmpl.surface
+    true = (1.05 * V + [0.002, 0.0, 0.0], F)
+    model, tmpl, names, seq = _template_case(tmp_path, true, 1.05 * tmpl.lengths_mm)
+    M._BASELINE_CACHE.clear()
+    calls = []
+    real = M.rest_errors
+    monkeypatch.setattr(M, "rest_errors", lambda *a, **k: calls.append(k.get("scale", False)) or real(*a, **k))
+    kw = dict(rest=tmpl.surface, bone_names=names, frame=tmpl.frame, template=tmpl)
+    first = M.gt_metrics([], None, seq, [], **kw)
+    second = M.gt_metrics([], None, seq, [], rest=(V * 1.01, F), bone_names=names, frame=tmpl.frame, template=tmpl)
+    assert calls == [False, False, True, False]  # fit, both baselines; then only the second fit
+    assert second["scaled_template_rest_mean_mm"] == first["scaled_template_rest_mean_mm"]
+    assert second["rest_mean_mm"] != first["rest_mean_mm"]
+    # The cache hands out copies: a caller changing its result cannot change the next one's.
+    second["baselines"]["template"]["rest"]["mean_mm"] = -1.0
+    third = M.gt_metrics([], None, seq, [], **kw)
+    assert third["template_rest_mean_mm"] == first["template_rest_mean_mm"]
+    # Another true surface is scored afresh.
+    seq2 = _gt_folder(tmp_path / "other", {}, (V * 0.97, F), 0.97 * tmpl.lengths_mm, names)
+    M.gt_metrics([], None, seq2, [], **kw)
+    assert calls[-2:] == [False, True]
