@@ -413,6 +413,16 @@ class CorrespondenceFitter:
             fi[idx], uv[idx] = project_to_surface(model.patches, X, prob_points[idx], a, b, cfg.projection_steps)
         return fi, uv
 
+    def _refresh(self, model, state: en.State, stale: np.ndarray, pts, frame_of, F) -> en.State:
+        """``state`` with the points ``stale`` (indices) started afresh from closest
+        points on its surface."""
+        if not len(stale):
+            return state
+        fi_s, uv_s = self._correspondences(model, pts[stale], frame_of[stale], F, state)
+        fi, uv = state.face_idx.copy(), state.uv.copy()
+        fi[stale], uv[stale] = fi_s, uv_s
+        return state.replace(face_idx=fi, uv=uv)
+
     def _reprojector(self, model, prob: en.Problem, pts, nrm, frame_of, F):
         cfg = self.config
         ecfg = cfg.energy
@@ -461,12 +471,7 @@ class CorrespondenceFitter:
         them starts them from closest points on the surface it starts from."""
         cfg = self.config
         idx = stage_points(frame_of, keep, stage.points)
-        stale = idx[~self._fresh[idx]]
-        if len(stale):
-            fi_s, uv_s = self._correspondences(model, pts[stale], frame_of[stale], F, state)
-            fi, uv = state.face_idx.copy(), state.uv.copy()
-            fi[stale], uv[stale] = fi_s, uv_s
-            state = state.replace(face_idx=fi, uv=uv)
+        state = self._refresh(model, state, idx[~self._fresh[idx]], pts, frame_of, F)
         self._fresh[:] = False
         self._fresh[idx] = True
         sub = state.replace(face_idx=state.face_idx[idx], uv=state.uv[idx])
@@ -588,14 +593,11 @@ class CorrespondenceFitter:
             timings[f"stage_{stage.name}"] = time.perf_counter() - ts
         if screen is not None and not active.all() and cfg.repose_iterations > 0:
             # The frames set aside get their poses fitted to the final shape, from fresh
-            # closest points (their correspondences were left behind while the shape moved).
+            # closest points (their correspondences were left behind while the shape
+            # moved, so they are stale and the stage restarts them).
             ts = time.perf_counter()
             left = cfg.time_budget_s - (time.perf_counter() - t0)
             if left > 0:
-                out = ~active[frame_of]
-                fi_o, uv_o = self._correspondences(model, pts, frame_of, F, state)
-                state = state.replace(face_idx=np.where(out, fi_o, state.face_idx),
-                                      uv=np.where(out[:, None], uv_o, state.uv))
                 repose = Stage("repose", ("theta", "corr"), cfg.repose_iterations)
                 state, res = self._lifted_stage(model, repose, state, pts, nrm, frame_of, np.ones(F, bool), F, gaps,
                                                 sil, left, cb, it_total)
@@ -603,13 +605,9 @@ class CorrespondenceFitter:
                 reasons["repose"] = res.reason
                 _add_lm_timings(timings, "repose", res)
             timings["stage_repose"] = time.perf_counter() - ts
-        if cfg.method == "lifted" and not self._fresh.all():
+        if cfg.method == "lifted":
             # Points a last stage left out get closest points on the final surface.
-            stale = np.flatnonzero(~self._fresh)
-            fi_s, uv_s = self._correspondences(model, pts[stale], frame_of[stale], F, state)
-            fi, uv = state.face_idx.copy(), state.uv.copy()
-            fi[stale], uv[stale] = fi_s, uv_s
-            state = state.replace(face_idx=fi, uv=uv)
+            state = self._refresh(model, state, np.flatnonzero(~self._fresh), pts, frame_of, F)
         # Final energy with every block (the same energy for both methods).
         final = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, (), cfg.use_instances, gaps,
                            sil).evaluate(state, False)

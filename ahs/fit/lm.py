@@ -369,7 +369,7 @@ def levenberg_marquardt(
     iteration_offset: int = 0,
     extra: dict | None = None,
     post_step: Callable[[Any], Any] | None = None,
-    precond_blocks: list[np.ndarray] | None = None,
+    precond_blocks: "list[np.ndarray] | BlockPreconditioner | None" = None,
     clip_step: Callable[[np.ndarray], np.ndarray] | None = None,
     converged: Callable[[Any, Any], bool] | None = None,
 ) -> LMResult:
@@ -444,7 +444,7 @@ def levenberg_marquardt(
                 delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
             else:
                 delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
-                                     ev.get("block_preconditioner", precond_blocks), Tm)
+                                     precond_blocks, Tm)
         except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             if isinstance(exc, ValueError) and "point" in str(exc):
                 raise

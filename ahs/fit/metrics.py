@@ -24,7 +24,6 @@ metres), in the order of ``data.frames``.
 from __future__ import annotations
 
 import copy
-
 import json
 import math
 from collections.abc import Sequence as Seq
