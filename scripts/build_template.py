@@ -52,7 +52,11 @@ Pipeline
    control vertices solve ``L V_ctrl = V_remeshed`` (sparse LU) with ``L`` the Loop
    limit mask of the project's subdivision scheme (``ahs.model.loop.limit_mask_matrix``
    when present, cross-checked against this script's own); the limit surface then
-   passes through the remeshed vertices, which lie on the MakeHuman surface.
+   passes through the remeshed vertices, which lie on the MakeHuman surface.  Between
+   them it cuts corners (0.5-1.3 mm short at the fingertips), so the control vertices are
+   then moved along their normals to fit the limit surface to the MakeHuman surface in
+   least squares (:func:`approximate_source`; source -> limit mean 0.28 -> 0.19 mm,
+   max 2.2 -> 1.4 mm).
 5. Weights: closest point on the cut MakeHuman surface, barycentric interpolation of
    the 20 hand bones' weights; the weights of all other bones (the forearm's) are
    folded into ``wrist.L``; cap vertices belong to ``wrist.L``; at most 4 bones per
@@ -96,6 +100,7 @@ import pymeshlab
 import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -138,6 +143,11 @@ PARAMS = {
     "cap_band_m": 0.001,  # vertices this close to the cutting plane belong to wrist.L
     "max_bones_per_vertex": 4,
     "min_weight": 1e-4,  # smaller weights are dropped before renormalising
+    # least-squares fit of the limit surface to MakeHuman's (approximate_source)
+    "fit_levels": 2,  # limit points of 2 Loop steps: 16 per control vertex
+    "fit_iterations": 8,  # closest-point updates (the change is below 1e-3 mm after 6)
+    "fit_alpha": 1e-2,  # pull of each normal offset to 0 (the interpolating mesh)
+    "fit_reverse_weight": 4.0,  # source vertices -> limit (10x sparser than the samples)
 }
 
 ROUND = 9  # decimals kept in the written files (1e-9 m)
@@ -619,6 +629,77 @@ def limit_mask(F: np.ndarray, n: int) -> tuple[sp.csr_matrix, str]:
     return theirs, "ahs.model.loop.limit_mask_matrix"
 
 
+def limit_samples_matrix(F: np.ndarray, n: int, levels: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """(K, n) sparse map from control vertices to the limit positions of the vertices of
+    ``levels`` Loop steps (points exactly on the limit surface), and the level's faces."""
+    S = sp.identity(n, format="csr")
+    Fk = np.asarray(F, np.int64)
+    for _ in range(levels):
+        Sk, Fk = igl.loop_matrix(Fk, S.shape[0])
+        S = sp.csr_matrix(Sk) @ S
+        Fk = np.asarray(Fk, np.int64)
+    return sp.csr_matrix(loop_limit_mask(Fk, S.shape[0]) @ S), Fk
+
+
+def limit_vs_source(Vctrl: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.ndarray, distal
+                    ) -> tuple[np.ndarray, np.ndarray, str]:
+    """Both directions between the limit surface (3 Loop steps, limit-masked) and the
+    source surface, distal of the wrist joint only (the cap and its rim are not
+    MakeHuman's surface): (source -> limit, limit -> source distances in metres, a summary)."""
+    A, Fl = limit_samples_matrix(F, len(Vctrl), 3)
+    Vl = np.asarray(A @ Vctrl)
+    d_mh = np.sqrt(igl.point_mesh_squared_distance(Vs[distal(Vs)], Vl, Fl)[0])
+    d_lim = np.sqrt(igl.point_mesh_squared_distance(Vl[distal(Vl)], Vs, Fs)[0])
+    return d_mh, d_lim, (f"MH->limit mean {d_mh.mean() * 1e3:.3f} mm, p95 {np.percentile(d_mh, 95) * 1e3:.3f}, "
+                         f"max {d_mh.max() * 1e3:.3f} mm; limit->MH mean {d_lim.mean() * 1e3:.3f} mm, max "
+                         f"{d_lim.max() * 1e3:.3f} mm")
+
+
+def approximate_source(V0: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.ndarray, distal) -> np.ndarray:
+    """Control vertices whose Loop limit surface fits the source surface in least squares.
+
+    Interpolating the remeshed vertices puts the limit surface through points of the
+    source, but between them the smooth limit surface cuts corners: at the fingertips it
+    fell 0.5-1.3 mm short of MakeHuman's (measured along each distal bone), so a fitter
+    using this template had to stretch the distal bones by about 1 mm to reach the tips of
+    real hands.  This minimises, over offsets ``t`` of the control vertices along their normals,
+    ``V = V0 + n t`` (an ICP on the limit surface; the limit points are linear in ``t``)::
+
+        sum_j |A_j V - c(A_j V)|^2 + w_r sum_i |A_{j(i)} V - p_i|^2 + alpha |t|^2
+
+    with ``A_j V`` the limit points of ``PARAMS["fit_levels"]`` Loop steps, ``c`` the
+    closest point on the source, ``p_i`` the source vertices and ``j(i)`` their closest
+    limit point (both distal of the wrist joint only), and a small pull ``alpha`` to the
+    interpolating mesh ``V0`` that keeps the problem well posed (the cap and its rim, where
+    there is no source, are held where they are).
+    """
+    A, _ = limit_samples_matrix(F, len(V0), PARAMS["fit_levels"])
+    alpha, w_r = PARAMS["fit_alpha"], PARAMS["fit_reverse_weight"]
+    keep_s = np.flatnonzero(distal(Vs))
+    # Move each control vertex along its normal only: the tangential layout (and with it
+    # the triangle quality that the remesh achieved) stays as it is.
+    N = np.asarray(igl.per_vertex_normals(V0, np.asarray(F, np.int64)), np.float64)
+    G = [A @ sp.diags(N[:, d]) for d in range(3)]  # d(limit points)_d / d(offsets)
+    # Vertices whose limit points are not distal of the wrist joint (the cap, its rim)
+    # have no source to fit: they stay where interpolation put them.
+    pull = np.where(distal(np.asarray(limit_mask(np.asarray(F, np.int64), len(V0))[0] @ V0)), alpha, 1e3)
+    t = np.zeros(len(V0))
+    for _ in range(PARAMS["fit_iterations"]):
+        V = V0 + N * t[:, None]
+        X = np.asarray(A @ V)
+        fwd = np.flatnonzero(distal(X))
+        _, _, C = igl.point_mesh_squared_distance(X[fwd], Vs, Fs)
+        nearest = cKDTree(X).query(Vs[keep_s])[1]
+        X0 = np.asarray(A @ V0)
+        rows = sp.vstack([g[fwd] for g in G] + [np.sqrt(w_r) * g[nearest] for g in G]
+                         + [sp.diags(np.sqrt(pull))]).tocsr()
+        rhs = np.concatenate([C[:, d] - X0[fwd, d] for d in range(3)]
+                             + [np.sqrt(w_r) * (Vs[keep_s, d] - X0[nearest, d]) for d in range(3)]
+                             + [np.zeros(len(V0))])
+        t = spla.splu(sp.csc_matrix(rows.T @ rows)).solve(np.asarray(rows.T @ rhs))
+    return V0 + N * t[:, None]
+
+
 # --------------------------------------------------------------------------- frames
 def blender_roll_matrix(nor: np.ndarray, roll: float) -> np.ndarray:
     """Blender's ``vec_roll_to_mat3_normalized``: columns are the bone's local axes."""
@@ -781,16 +862,15 @@ def build(src: dict, verbose: bool = True) -> dict:
     check_clean(rep_c, "control mesh")
     log(f"interpolation: control vertices moved mean {move.mean() * 1e3:.3f} mm, max "
         f"{move.max() * 1e3:.3f} mm; limit residual {residual:.1e} m ({mask_src})")
+    distal = lambda X: (X @ n_fore_r) > 0  # noqa: E731 -- MakeHuman's own surface, not the cap
+    log("limit surface vs MakeHuman, interpolating: " + limit_vs_source(Vctrl, Fr, Vc, Fc, distal)[2])
+    Vctrl = approximate_source(Vctrl, Fr, Vc, Fc, distal)
+    Vr = L @ Vctrl  # the limit positions of the control vertices (no longer the remeshed ones)
+    d_mh, d_lim, summary = limit_vs_source(Vctrl, Fr, Vc, Fc, distal)
+    log("limit surface vs MakeHuman, least squares:  " + summary)
+    rep_c = mesh_report(Vctrl, Fr)
+    check_clean(rep_c, "fitted control mesh")
 
-    # ---- how well the limit surface reproduces the MakeHuman cut (distal of the
-    # wrist joint: the cap and its rim are not MakeHuman's surface)
-    Vl, Fl = igl.loop(Vctrl, Fr, 3)  # 3 Loop steps: close to the limit surface
-    Vl, Fl = np.asarray(Vl, np.float64), np.asarray(Fl, np.int64)
-    d_mh = np.sqrt(igl.point_mesh_squared_distance(Vc[(Vc @ n_fore_r) > 0], Vl, Fl)[0])
-    d_lim = np.sqrt(igl.point_mesh_squared_distance(Vl[(Vl @ n_fore_r) > 0], Vc, Fc)[0])
-    log(f"limit surface vs MakeHuman: MH->limit mean {d_mh.mean() * 1e3:.3f} mm, max "
-        f"{d_mh.max() * 1e3:.3f} mm; limit->MH mean {d_lim.mean() * 1e3:.3f} mm, max "
-        f"{d_lim.max() * 1e3:.3f} mm")
 
     # ---- skinning weights
     sqd, fid, cp = igl.point_mesh_squared_distance(Vr, Vsurf, Fsurf)

@@ -333,6 +333,37 @@ def test_hand_dimensions(left: Template) -> None:
     assert np.linalg.norm(c - a) < width  # the joints lie inside the palm
 
 
+def test_limit_surface_reaches_the_makehuman_surface() -> None:
+    # The control mesh is fitted so that its Loop limit surface approximates MakeHuman's
+    # full-resolution hand (shipped as the reference simulator's hand, the same hm08 mesh
+    # and joints); the interpolating mesh it replaced cut corners: 0.25 mm inside on
+    # average, and 0.5-1.3 mm short at the fingertips, which the fitter paid for with
+    # distal bones stretched by about 1 mm on any hand that is not its own template.
+    from ahs.model.hand import load_hand
+    from ahs.sensor.reference_sim import load_reference_hand
+
+    model, ref = load_hand("left"), load_reference_hand()
+    V, F = (np.asarray(a) for a in model.surface(np.asarray(model.template.vertices), 3))
+    R = np.asarray(ref.vertices, np.float64)
+    R = R[R[:, 1] > 0.01]  # distal of the wrist (the template's cap is not MakeHuman's)
+    signed = igl.signed_distance(R, np.ascontiguousarray(V, np.float64),
+                                 np.ascontiguousarray(F, np.int64))[0]
+    assert abs(np.mean(signed)) < 0.2e-3 and np.percentile(np.abs(signed), 95) < 0.7e-3
+    t = model.template
+    for b in fingertip_bones(t):
+        u = t.tails[b] - t.heads[b]
+        length = np.linalg.norm(u)
+        u = u / length
+
+        def reach(X: np.ndarray) -> float:
+            rel = X - t.heads[b]
+            a = rel @ u
+            near_axis = np.linalg.norm(rel - np.outer(a, u), axis=1) < 0.5 * length
+            return float(a[(a > 0) & near_axis].max())
+
+        assert abs(reach(V) - reach(np.asarray(ref.vertices))) < 0.7e-3, t.bone_names[b]
+
+
 # --------------------------------------------------------------------------- mirroring
 def test_mirror(left: Template, right: Template) -> None:
     assert right.handedness == "right"
