@@ -2,7 +2,8 @@
 
 Weights are the supplement's (``supplementary-user-specific-hand-modeling.md``, sec. 2):
 sigma_x 0.3, lambda_norm 0.1, lambda_core 3, lambda_inst 2.5, lambda_skeleton 0.5,
-lambda_L2 0.05 (200 here: see "L2" below), lambda_prior 10, lambda_motion 300,
+lambda_L2 0.05 (200 here: see "L2" below), lambda_prior 10 (1 for the Gaussian part
+here: see "prior" below), lambda_motion 300,
 lambda_scale 1000.  All of them,
 the robust kernel and the length unit live in the frozen :class:`EnergyConfig`.
 
@@ -146,7 +147,8 @@ class EnergyConfig:
         kernel: "cauchy", "geman_mcclure" or "l2".
         lambda_data: weight of the data term (the paper's is 1).
         lambda_norm .. lambda_scale: the supplement's weights.
-        lambda_limits: weight of the joint-limit residuals; None = lambda_prior.
+        lambda_limits: weight of the joint-limit residuals; None = lambda_prior (the
+            supplement has one weight for both: its 10 is kept for the limits).
         lambda_core_l2: weight of the core's deviation from the retargeted template
             ``V_c - T(kappa)`` in the L2 term; None = lambda_l2 (the supplement has one
             lambda_L2 for both).
@@ -172,8 +174,8 @@ class EnergyConfig:
     lambda_inst: float = 2.5
     lambda_skeleton: float = 0.5
     lambda_l2: float = 200.0
-    lambda_prior: float = 10.0
-    lambda_limits: float | None = None
+    lambda_prior: float = 1.0
+    lambda_limits: float | None = 10.0
     lambda_core_l2: float | None = None
     lambda_m2d: float = 0.0
     m2d_dilate_px: int = 2
