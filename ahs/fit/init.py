@@ -18,8 +18,11 @@ frame.  Per frame (:func:`initialise`):
    (:func:`_search_scale`), since a forearm left in the mask lengthens the cloud.
    ``kappa = [s, 1, ..., 1]``.
 3. **Hypotheses**: fingers along ``+e1`` or ``-e1``, palm towards or away from the
-   camera, each rolled about the long axis by ``roll_deg`` (default only 0: ICP
-   recovers rolls up to edge-on views), each with the template's fingers at rest and
+   camera, each rolled about the long axis by ``roll_deg`` (0 and +-45 degrees: from 0
+   alone ICP fell into a 55 degree error on an edge-on right hand, and on a reference
+   simulator sequence turning through the side view two of the three worst frames were
+   mis-initialised; with the rolls the posed error there went 2.71 -> 2.25 mm, at 7 ->
+   20 s of initialisation for 15 frames), each with the template's fingers at rest and
    half flexed (``finger_flex``; a rest-pose template fits a flexed hand by tilting,
    which cost 30-40 degrees on the flexed frames of the calibration motion).  The
    translation puts the centroid of the template points that face the camera on ``c``.
@@ -43,8 +46,8 @@ frame.  Per frame (:func:`initialise`):
    restarted from its neighbours' choices (``propagate`` passes), the new candidates
    join the pool, and the chain is solved again.
 
-Cost (2 cores, shared): about 0.5-1 s per frame (8 hypotheses x ICP + one stride-4
-render each) plus a fixed 2-3 s for the scale search.
+Cost (2 cores): about 1-1.5 s per frame (24 hypotheses x ICP + one stride-4 render
+each) plus a fixed 2-3 s for the scale search.
 
 Finger pose: all joint rotations are zero (the template's rest pose; the flexed
 variants only steer the rigid fit, unless ``keep_finger_pose``); the instance
@@ -109,7 +112,7 @@ class InitConfig:
     icp_sigma_mm: tuple[float, float] = (15.0, 4.0)
     trim_mm: float = 30.0
     normal_cos: float = 0.0
-    roll_deg: tuple[float, ...] = (0.0,)
+    roll_deg: tuple[float, ...] = (0.0, -45.0, 45.0)
     silhouette_weight: float = 3.0
     front_weight: float = 3.0
     front_tol_mm: float = 15.0
