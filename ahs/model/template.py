@@ -16,8 +16,9 @@ Mesh
 ----
 ``vertices``/``faces`` are the *control mesh* of a Loop subdivision surface: closed,
 manifold, genus 0, one component, counter-clockwise seen from outside, a cap closing
-the wrist.  It is interpolating: the limit surface passes through the MakeHuman surface
-at the limit points of the control vertices (``ahs.model.loop.limit_positions``).
+the wrist.  Its limit surface approximates the MakeHuman surface in least squares
+(``scripts/build_template.py``: 0.19 mm mean, 1.4 mm at most, the fingertips within
+0.6 mm); an interpolating mesh, through points of that surface, cut corners between them.
 
 Skeleton
 --------
