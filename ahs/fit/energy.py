@@ -86,9 +86,24 @@ L2         sqrt(lambda_L2) L [(V_f - V_c) for every f; V_c - T(kappa)]: small
            the motion term (3.88 mm) did not help: the core was what went wrong.  With
            lengths in centimetres and the data term in units of sigma_x (see above), the
            supplement's 0.05 was meant for another normalisation; the other weights keep
-           the supplement's values.
-prior      sqrt(lambda_prior) [prior_residuals(theta_f); limit_residuals(theta_f)]
-           (:mod:`ahs.model.pose_prior`), per frame.
+           the supplement's values but lambda_prior (below).
+prior      [sqrt(lambda_prior) prior_residuals(theta_f); sqrt(lambda_limits)
+           limit_residuals(theta_f)] (:mod:`ahs.model.pose_prior`), per frame.
+           lambda_prior is 1, not the supplement's 10, and the limits keep 10 (a measured
+           departure).  With the data term a negative log-likelihood in units of sigma_x
+           (a point at 1 sigma costs about 1), lambda_prior = 1 makes the Gaussian prior
+           (mean the rest pose, sd a quarter of each joint's range) a negative
+           log-density on the same scale; at 10 it outweighed the data: started at the
+           true shape and poses of a template-simulator subject, the fit moved the
+           fingers towards the rest pose (prior energy 900 -> 1475 while the data term
+           fell) and shortened the bones to make up for it.  Training subject 104
+           (template simulator, 15 frames, 800 points, correspondence): posed surfaces
+           1.14 -> 0.57 mm, bone-length MAE 1.02 -> 0.68 mm, rest model 0.44 -> 0.41 mm
+           (0.3 gave the same; lambda_motion 30 instead of 300 changed little).  Over
+           three training subjects (template simulator 104; reference simulator 101 and
+           103, right hand, Kinect v2; 15 frames, 500 points, ``both``), mean rest model /
+           bone MAE / posed surfaces: lambda_prior 1: 0.62 / 1.47 / 1.16 mm; 3: 0.61 /
+           1.45 / 1.22 mm; 10: 0.69 / 1.81 / 1.54 mm.
 motion     sqrt(lambda_motion) U (theta_f - theta_{f-1}) / g_f, f >= 1, U = 1 for angles
            and L for the translation (cm); g_f is the number of video frames between
            the two keyframes (from numeric frame stems, see
