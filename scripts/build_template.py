@@ -655,7 +655,8 @@ def limit_vs_source(Vctrl: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.nda
                          f"{d_lim.max() * 1e3:.3f} mm")
 
 
-def approximate_source(V0: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.ndarray, distal) -> np.ndarray:
+def approximate_source(V0: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.ndarray, distal,
+                       L: sp.csr_matrix) -> np.ndarray:
     """Control vertices whose Loop limit surface fits the source surface in least squares.
 
     Interpolating the remeshed vertices puts the limit surface through points of the
@@ -671,7 +672,7 @@ def approximate_source(V0: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.nda
     closest point on the source, ``p_i`` the source vertices and ``j(i)`` their closest
     limit point (both distal of the wrist joint only), and a small pull ``alpha`` to the
     interpolating mesh ``V0`` that keeps the problem well posed (the cap and its rim, where
-    there is no source, are held where they are).
+    there is no source, are held where they are; ``L`` is the limit mask, which tells them).
     """
     A, _ = limit_samples_matrix(F, len(V0), PARAMS["fit_levels"])
     alpha, w_r = PARAMS["fit_alpha"], PARAMS["fit_reverse_weight"]
@@ -682,7 +683,8 @@ def approximate_source(V0: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.nda
     G = [A @ sp.diags(N[:, d]) for d in range(3)]  # d(limit points)_d / d(offsets)
     # Vertices whose limit points are not distal of the wrist joint (the cap, its rim)
     # have no source to fit: they stay where interpolation put them.
-    pull = np.where(distal(np.asarray(limit_mask(np.asarray(F, np.int64), len(V0))[0] @ V0)), alpha, 1e3)
+    pull = np.where(distal(np.asarray(L @ V0)), alpha, 1e3)
+    X0 = np.asarray(A @ V0)
     t = np.zeros(len(V0))
     for _ in range(PARAMS["fit_iterations"]):
         V = V0 + N * t[:, None]
@@ -690,7 +692,6 @@ def approximate_source(V0: np.ndarray, F: np.ndarray, Vs: np.ndarray, Fs: np.nda
         fwd = np.flatnonzero(distal(X))
         _, _, C = igl.point_mesh_squared_distance(X[fwd], Vs, Fs)
         nearest = cKDTree(X).query(Vs[keep_s])[1]
-        X0 = np.asarray(A @ V0)
         rows = sp.vstack([g[fwd] for g in G] + [np.sqrt(w_r) * g[nearest] for g in G]
                          + [sp.diags(np.sqrt(pull))]).tocsr()
         rhs = np.concatenate([C[:, d] - X0[fwd, d] for d in range(3)]
@@ -864,7 +865,7 @@ def build(src: dict, verbose: bool = True) -> dict:
         f"{move.max() * 1e3:.3f} mm; limit residual {residual:.1e} m ({mask_src})")
     distal = lambda X: (X @ n_fore_r) > 0  # noqa: E731 -- MakeHuman's own surface, not the cap
     log("limit surface vs MakeHuman, interpolating: " + limit_vs_source(Vctrl, Fr, Vc, Fc, distal)[2])
-    Vctrl = approximate_source(Vctrl, Fr, Vc, Fc, distal)
+    Vctrl = approximate_source(Vctrl, Fr, Vc, Fc, distal, L)
     Vr = L @ Vctrl  # the limit positions of the control vertices (no longer the remeshed ones)
     d_mh, d_lim, summary = limit_vs_source(Vctrl, Fr, Vc, Fc, distal)
     log("limit surface vs MakeHuman, least squares:  " + summary)

@@ -601,6 +601,7 @@ class Problem:
         if silhouettes is not None and len(silhouettes.inside) != self.F:
             raise ValueError(f"{len(silhouettes.inside)} silhouettes for {self.F} frames")
         self.silhouettes = silhouettes if config.lambda_m2d > 0 else None
+        self._column_map: sp.csr_matrix | None = None  # built on first use (column_map)
 
     # -- columns ------------------------------------------------------------ #
 
@@ -991,7 +992,7 @@ class Problem:
         lay = self.layout
         if not self.use_instances or "inst" not in lay.offsets or "core" not in lay.offsets:
             return None
-        if getattr(self, "_column_map", None) is None:
+        if self._column_map is None:
             n = lay.n
             eye3M = np.arange(3 * self.M)
             core = self._col("core", eye3M)
