@@ -192,9 +192,33 @@ def truth_metrics(model: Any, params: FitParams, data: FitData, seq_path: str | 
         surfaces = posed_surfaces(model, params, level)
     heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), params.kappa)
     rest = model.surface(params.core, level)
-    return M.gt_metrics(surfaces, (heads.points, tails.points), src, data.stems, rest=rest,
-                        bone_names=model.template.bone_names, frame=_hand_frame(model, heads.points),
-                        template=template_rest_model(model, level))
+    out = M.gt_metrics(surfaces, (heads.points, tails.points), src, data.stems, rest=rest,
+                       bone_names=model.template.bone_names, frame=_hand_frame(model, heads.points),
+                       template=template_rest_model(model, level))
+    out["true_outside_share"] = true_outside_share(data, src)
+    return out
+
+
+def true_outside_share(data: FitData, seq_path: str | Path) -> float | None:
+    """The floor of ``model_outside_share``: the same measure for the true posed
+    surfaces (``gt/frames/<stem>.ply``), median over frames.
+
+    The true hand also has pixels outside the observed hand mask: where the sensor
+    drops depth at the silhouette, and beyond the segmentation's wrist cut, so a fit
+    is judged against this number rather than against 0.  None when a frame's true
+    mesh cannot be read (best effort, as the other ground-truth metrics).
+    """
+    from ahs.fit import metrics as M
+
+    meshes = []
+    for stem in data.stems:
+        try:
+            m = read_ply(Path(seq_path) / "gt" / "frames" / f"{stem}.ply")
+        except InputError:
+            return None
+        meshes.append((m.vertices, m.faces))
+    _, _, share = M.silhouette_overflow(meshes, data)
+    return float(np.median(share)) if share else None
 
 
 def _hand_frame(model: Any, heads: np.ndarray) -> Any:

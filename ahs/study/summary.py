@@ -35,6 +35,8 @@ MEASURES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "E_m2d_px": ("E_m2d (model to data)", "px", ("metrics", "E_m2d_px")),
     "model_outside_share": ("model pixels outside the observed hand (median over frames)", "share",
                             ("metrics", "model_outside_share")),
+    "true_outside_share": ("the true hand's pixels outside the observed hand (the floor)", "share",
+                           ("metrics", "gt", "true_outside_share")),
     "surface_mean_mm": ("surface error, mean of both directions", "mm", ("metrics", "gt", "surface_mean_mm")),
     "fit_to_true_p95_mm": ("surface error, fit to true, 95th pct.", "mm", ("metrics", "gt", "fit_to_true_p95_mm")),
     "rest_mean_mm": ("rest model error (rigidly aligned)", "mm", ("metrics", "gt", "rest_mean_mm")),

@@ -117,6 +117,30 @@ def test_e_m2d_renders_the_model_against_the_silhouette():
     assert share[1] == 0.0 and share[0] == pytest.approx(3 / len(c_in))
 
 
+def test_the_true_hands_outside_share_is_the_floor_of_the_measure(tmp_path):
+    # The true surface of each frame is the square; the observed masks are the square
+    # itself and the square less 3 columns (a wrist cut or edge drop-out): the truth's
+    # share is then 0 and 3 columns, and the median over the frames is their mean.
+    from ahs.fit.result import true_outside_share
+
+    half = 0.05
+    V = np.array([[-half, -half, 0.5], [half, -half, 0.5], [half, half, 0.5], [-half, half, 0.5]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = project(V, INTR)
+    cols, rows = np.arange(INTR.width), np.arange(INTR.height)
+    in_c = (cols > uv[:, 0].min()) & (cols < uv[:, 0].max())
+    full = ((rows > uv[:, 1].min()) & (rows < uv[:, 1].max()))[:, None] & in_c[None, :]
+    shrunk = full.copy()
+    shrunk[:, np.flatnonzero(in_c)[-3:]] = False
+    seq = tmp_path / "seq"
+    for stem in ("000", "001"):
+        write_ply(seq / "gt" / "frames" / f"{stem}.ply", V, F)
+    data = _data([V, V], [full, shrunk])
+    assert true_outside_share(data, seq) == pytest.approx(0.5 * 3 / in_c.sum())
+    (seq / "gt" / "frames" / "001.ply").unlink()  # best effort: no number, no error
+    assert true_outside_share(data, seq) is None
+
+
 def _gt_folder(tmp_path, frames, rest, bone_lengths, names=None):
     gt = tmp_path / "seq" / "gt"
     for stem, (V, F) in frames.items():
