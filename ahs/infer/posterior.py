@@ -14,8 +14,10 @@ Stages (each announced on stderr):
 
 ``posterior/chain.h5`` (the chain), ``posterior.nc`` (ArviZ InferenceData),
 ``summary.json`` (per parameter and per derived quantity: mean, sd, 5/50/95 %
-quantiles, tau, ESS, R-hat; the Laplace comparator; against the ground truth when the
-sequence has ``gt/``), ``corner.png`` (the derived quantities, mm) and
+quantiles, tau, ESS, R-hat; ``bone_lengths_mm``: every bone of ``result.json`` with
+mean, sd and its 5/25/50/75/95 % quantiles in mm (CONTRACT.md), and
+``bone_lengths_mm_laplace`` the same from the Laplace comparator; against the ground
+truth when the sequence has ``gt/``), ``corner.png`` (the derived quantities, mm) and
 ``surface_sd.ply`` (the rest limit surface coloured by the per-vertex posterior
 standard deviation, mm; also stored as a vertex property ``sd_mm``).
 """
@@ -26,6 +28,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -112,8 +115,8 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def _truth(seq_path: Path, bone_names) -> np.ndarray | None:
-    """The true derived lengths from the sequence's ``gt/params.json`` (evaluation only;
-    best effort: a simulator's truth this project cannot read is a warning and None)."""
+    """The true bone lengths (B,) mm from the sequence's ``gt/params.json`` (evaluation
+    only; best effort: a simulator's truth this project cannot read is a warning and None)."""
     import warnings
 
     from ahs.fit.metrics import true_bone_lengths
@@ -128,7 +131,28 @@ def _truth(seq_path: Path, bone_names) -> np.ndarray | None:
     if lengths is None:
         warnings.warn(f"{p}: {why}; the posterior is not compared with the truth", stacklevel=2)
         return None
-    return quantities_from_lengths(lengths, bone_names)
+    return lengths
+
+
+def bone_length_stats(lengths_mm: np.ndarray, names: Sequence[str], truth_mm: np.ndarray | None = None
+                      ) -> dict[str, dict[str, Any]]:
+    """``{bone: {mean, sd, q05, q25, q50, q75, q95}}`` (mm, CONTRACT.md) of posterior
+    draws ``lengths_mm`` (n, B), one entry per name of ``names`` (B,) in that order;
+    with ``truth_mm`` (B,) also ``truth`` and whether the central 50 % / 90 % intervals
+    hold it (``in50``, ``in90``)."""
+    L = np.asarray(lengths_mm, dtype=np.float64)
+    if L.ndim != 2 or L.shape[1] != len(names):
+        raise ValueError(f"lengths {L.shape} do not match {len(names)} bone names")
+    out: dict[str, dict[str, Any]] = {}
+    for b, name in enumerate(names):
+        e: dict[str, Any] = _stats(L[:, b])
+        if truth_mm is not None:
+            t = float(truth_mm[b])
+            e["truth"] = t
+            e["in50"] = bool(e["q25"] <= t <= e["q75"])
+            e["in90"] = bool(e["q05"] <= t <= e["q95"])
+        out[str(name)] = e
+    return out
 
 
 def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(), quiet: bool = False,
@@ -220,7 +244,13 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     rng = np.random.default_rng(scfg.seed)
     draws_l = rng.multivariate_normal(mean_l, cov_l, size=min(4000, max(len(flat), 500)))
     q_lap = space.quantities(draws_l)
-    truth = _truth(seq, model.template.bone_names)
+    bone_names = list(model.template.bone_names)
+    truth_len = _truth(seq, bone_names)
+    truth = quantities_from_lengths(truth_len, bone_names) if truth_len is not None else None
+    # Every bone of result.json (same names, CONTRACT.md), from the MCMC draws; the
+    # Laplace approximation's beside it.
+    doc["bone_lengths_mm"] = bone_length_stats(space.bone_lengths_mm(flat), bone_names, truth_len)
+    doc["bone_lengths_mm_laplace"] = bone_length_stats(space.bone_lengths_mm(draws_l), bone_names, truth_len)
     doc["quantities"] = {}
     for k, name in enumerate(QUANTITY_NAMES):
         entry = {"mcmc": _stats(q_mcmc[:, k]), "laplace": _stats(q_lap[:, k]),

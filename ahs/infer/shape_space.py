@@ -121,7 +121,10 @@ class ShapeSpace:
         return X + self.fit.instance[f]
 
     def bone_lengths_mm(self, z: np.ndarray) -> np.ndarray:
-        """(B,) bone lengths for z, mm."""
+        """(B,) bone lengths for z (7,), mm; for z (n, 7): (n, B)."""
+        z = np.asarray(z, dtype=np.float64)
+        if z.ndim == 2:
+            return np.stack([self.bone_lengths_mm(zi) for zi in z]) if len(z) else np.zeros((0, self.model.n_bones))
         h, t = kin.joint_positions(self.model.skeleton, kin.identity_pose(self.model.n_bones), self.kappa(z))
         return 1e3 * np.linalg.norm(t.points - h.points, axis=1)
 

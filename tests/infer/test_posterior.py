@@ -114,6 +114,18 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     for q in doc["quantities"].values():
         assert q["mcmc"]["q05"] <= q["mcmc"]["q50"] <= q["mcmc"]["q95"]
         assert q["laplace"]["sd"] > 0 and "truth" in q and isinstance(q["mcmc"]["in90"], bool)
+    # Every bone of result.json, by the same names (CONTRACT.md), in mm; the digit
+    # lengths are sums of the phalanges' draws, so their medians agree within sampling.
+    bone_names = json.loads((fit / "result.json").read_text())["parameters"]["shape"]["bone_names"]
+    for key in ("bone_lengths_mm", "bone_lengths_mm_laplace"):
+        bl = doc[key]
+        assert list(bl) == bone_names
+        for e in bl.values():
+            assert e["q05"] <= e["q25"] <= e["q50"] <= e["q75"] <= e["q95"] and e["sd"] > 0
+            assert 5.0 < e["mean"] < 120.0 and isinstance(e["in90"], bool) and e["truth"] > 0
+    fit_len = json.loads((fit / "result.json").read_text())["parameters"]["shape"]["bone_lengths_mm"]
+    for name in bone_names:  # the posterior is centred near the fit (a MAP in its neighbourhood)
+        assert abs(doc["bone_lengths_mm"][name]["q50"] - fit_len[name]) < 5 * doc["bone_lengths_mm"][name]["sd"] + 0.5
     ply = read_ply(post / "surface_sd.ply")
     assert ply.colors is not None and "sd_mm" in ply.scalars and np.all(ply.scalars["sd_mm"] >= 0)
     import arviz as az
@@ -155,3 +167,19 @@ def test_posterior_config_validates():
         LikelihoodConfig(temperature=0.0)
     assert PosteriorConfig().sampler.walkers >= 2 * len(NAMES)
     assert isinstance(PosteriorConfig().sampler, SamplerConfig)
+
+
+def test_bone_length_stats_known_quantiles_and_coverage():
+    from ahs.infer.posterior import bone_length_stats
+
+    rng = np.random.default_rng(7)
+    L = np.c_[rng.normal(40.0, 2.0, 200_000), rng.normal(20.0, 0.5, 200_000)]
+    st = bone_length_stats(L, ["a", "b"], truth_mm=np.array([40.5, 21.0]))
+    assert list(st) == ["a", "b"]
+    assert st["a"]["mean"] == pytest.approx(40.0, abs=0.02) and st["a"]["sd"] == pytest.approx(2.0, rel=0.01)
+    assert st["a"]["q05"] == pytest.approx(40.0 - 1.6449 * 2.0, abs=0.03)
+    assert st["a"]["q75"] == pytest.approx(40.0 + 0.6745 * 2.0, abs=0.03)
+    assert st["a"]["in50"] and st["a"]["in90"]  # 0.25 sd from the mean
+    assert not st["b"]["in50"] and not st["b"]["in90"]  # 2 sd from the mean
+    with pytest.raises(ValueError):
+        bone_length_stats(L, ["a"])
