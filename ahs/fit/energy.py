@@ -4,8 +4,7 @@ Weights are the supplement's (``supplementary-user-specific-hand-modeling.md``, 
 sigma_x 0.3, lambda_norm 0.1, lambda_core 3, lambda_inst 2.5, lambda_skeleton 0.5,
 lambda_L2 0.05 (200 here: see "L2" below), lambda_prior 10 (1 for the Gaussian part
 here: see "prior" below), lambda_motion 300,
-lambda_scale 1000 (200 for the bones and 1 for the global scale here: see "scale"
-below).  All of them,
+lambda_scale 1000.  All of them,
 the robust kernel and the length unit live in the frozen :class:`EnergyConfig`.
 
 Convention
@@ -112,22 +111,7 @@ motion     sqrt(lambda_motion) U (theta_f - theta_{f-1}) / g_f, f >= 1, U = 1 fo
            is a per-video-frame smoothness weight; dividing by the gap keeps that
            meaning for sequences of sparse keyframes (the real SR305 sequence keeps
            every 20th frame) instead of pinning far-apart poses together.
-scale      sqrt(lambda_scale) (beta - 1) for the bone scales and
-           sqrt(lambda_global_scale) (s - 1) for the global scale (kappa = [s, beta]).
-           Both depart from the supplement's single 1000 (a measured departure).  With
-           the data in units of sigma_x, 1000 is a Gaussian prior of sd 3.2 % per bone,
-           while adult phalanges vary by more than that relative to one another (and
-           the reference simulator draws them uniformly within +-15 %): a phalanx is seen
-           only through how the finger bends, so the prior won and shrank every bone
-           to the template's proportions (reference subject 101, bone scales only, 15
-           frames: little middle phalanx fitted 1.01 for a true 0.86).  The global
-           size, which the data pin well, was pulled to the template's by the same
-           3.2 %.  lambda_scale 200 (sd 7 %) and lambda_global_scale 1 (free), three
-           training subjects (template 104, reference 101 and 103; 15 frames, 500
-           points, ``both``), mean rest model / bone MAE: 0.58 / 1.36 mm against 0.62 /
-           1.47 mm at 1000 and 1000, 0.59 / 1.39 mm at 200 and 200; the bones-only
-           reference subject 101: 0.31 / 1.18 against 0.37 / 1.46 mm (800 points).
-           lambda_scale 100 gave no more (0.74 / 1.85 on subject 101, 0.72 / 1.87 at 200).
+scale      sqrt(lambda_scale) (kappa - 1).
 
 All term functions are pure; :class:`Problem` assembles them into one sparse J.
 The Jacobians are checked against central differences in tests/fit/test_energy.py.
@@ -191,7 +175,9 @@ class EnergyConfig:
             and the model's silhouette disagree by a pixel or two at best).
         lambda_global_scale: weight of ``(kappa_0 - 1)^2``, the global scale's pull to
             the template's size; None = lambda_scale (the supplement has one weight for
-            every entry of kappa).  1: hand size is left to the data ("scale" above).
+            every entry of kappa).  Measured on the training subjects: 100 for the
+            global scale with 5000 for the bone scales gave rest errors 0.56 / 0.83 mm
+            against 0.53 / 0.65 mm with the supplement's single weight, so it stays None.
         length_unit: residual length units per metre (100: centimetres).
     """
 
@@ -208,9 +194,9 @@ class EnergyConfig:
     lambda_core_l2: float | None = None
     lambda_m2d: float = 0.0
     m2d_dilate_px: int = 2
-    lambda_global_scale: float | None = 1.0
+    lambda_global_scale: float | None = None
     lambda_motion: float = 300.0
-    lambda_scale: float = 200.0
+    lambda_scale: float = 1000.0
     length_unit: float = 100.0
 
     def __post_init__(self) -> None:
