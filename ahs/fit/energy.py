@@ -111,7 +111,19 @@ motion     sqrt(lambda_motion) U (theta_f - theta_{f-1}) / g_f, f >= 1, U = 1 fo
            is a per-video-frame smoothness weight; dividing by the gap keeps that
            meaning for sequences of sparse keyframes (the real SR305 sequence keeps
            every 20th frame) instead of pinning far-apart poses together.
-scale      sqrt(lambda_scale) (kappa - 1).
+scale      sqrt(lambda_scale) (kappa - 1), the supplement's 1000 for every entry: with
+           the data in units of sigma_x a Gaussian prior of sd 3.2 % per bone scale.
+           Phalanges are seen only through how a finger bends, and the prior shrinks
+           them towards the template's proportions (reference subject 101 with only its
+           bone scales changed, 15 frames: the little finger's middle phalanx fitted
+           at 1.01 for a true 0.86; the same subject at the template's shape has every
+           digit within 0.4 mm).  Tried: lambda_scale 200 with the global scale free
+           (lambda_global_scale 1): three training subjects, mean rest model / bone
+           MAE 0.58 / 1.36 mm against 0.62 / 1.47 mm, most of it from one subject; on
+           the held-out subjects where the study had run (14 of its 48 fits) it was
+           worse (template-simulator bone MAE 0.40 -> 0.62, 0.58 -> 0.84, 0.64 -> 0.94
+           mm; reference rest 0.68 -> 0.96 mm on one), so it is not the default.
+           lambda_scale 100 gave no more on the training subjects.
 
 All term functions are pure; :class:`Problem` assembles them into one sparse J.
 The Jacobians are checked against central differences in tests/fit/test_energy.py.
