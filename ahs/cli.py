@@ -2,7 +2,8 @@
 into one line.
 
 Bad input (:class:`ahs.errors.InputError`) prints ``ahs: error: <file>: <problem>``
-and exits with status 2; ``--debug`` shows the traceback instead.
+and exits with status 2; ``--debug`` shows the traceback instead.  ``ahs`` without a
+command prints the help on stdout and exits with status 0.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ahs", description="Analysis-by-synthesis hand modelling from depth sequences.")
     p.add_argument("--version", action="version", version=f"ahs {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    # Not required: bare ``ahs`` prints this help (stdout, exit 0; see main).
+    sub = p.add_subparsers(dest="command", required=False, parser_class=_Parser)
 
     m = sub.add_parser("model", help="the hand model")
     msub = m.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
@@ -367,6 +369,9 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    if args.command is None:  # bare ``ahs`` (or only ``--debug``): the help, not an error
+        parser.print_help(sys.stdout)
+        return 0
     if not args.debug:
         warnings.showwarning = _one_line_warning
     handlers = {

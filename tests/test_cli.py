@@ -108,3 +108,13 @@ def test_bad_command_lines_give_one_line_and_exit_2(tmp_path, capsys, argv, need
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ahs: error:") and needle in err[0], err
     assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists() and not (tmp_path / "s").exists()
+
+
+def test_bare_ahs_prints_the_help_and_exits_0(capsys):
+    assert main([]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("usage: ahs") and err == ""
+    for command in ("model", "simulate", "fit", "sample", "run", "report", "bench", "demo"):
+        assert command in out
+    p = subprocess.run([sys.executable, "-m", "ahs.cli"], capture_output=True, text=True, cwd=REPO)
+    assert p.returncode == 0 and p.stdout.startswith("usage: ahs") and p.stderr == "", p.stderr

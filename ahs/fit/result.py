@@ -13,7 +13,7 @@ old folder or the complete new one)::
 ``result.json`` (strict JSON: a value that is not finite is written as ``null`` and
 its JSON path is listed with the reason under ``"nulls"``)::
 
-    {"format": "ahs-fit", "format_version": 1, "method": ..., "sequence": ...,
+    {"format": "ahs-fit", "format_version": 1, "method": ..., "sequence": <absolute path>,
      "handedness": ..., "handedness_source": "intrinsics" | "assumed ...",
      "stems": [...], "skipped": [{"stem", "reason"}],
      "surface_level": n,
@@ -25,6 +25,9 @@ its JSON path is listed with the reason under ``"nulls"``)::
      "timings": {...}, "versions": {...}, "config": {...}, "history": [...],
      "extra": {...}, "files": {...}, "nulls": {path: reason}}
 
+``sequence`` is the fitted sequence folder, absolute and resolved, so that the fit can
+be used from any working directory (:func:`sequence_path`; results of earlier versions
+hold the path as it was given, relative to the working directory of the fit).
 ``instance_offsets_m`` is ``null`` for a frame whose offsets are all zero (the usual
 case), else the (M, 3) offsets, so :func:`read_fit` restores the parameters exactly.
 """
@@ -76,6 +79,7 @@ class FitResult:
         rest: (V, F) rest-pose limit surface; control: (V, F) control mesh.
         frames: stem -> (V, F) posed limit surface (camera frame).
         raw: the whole parsed result.json.
+        sequence: the fitted sequence folder (:func:`sequence_path`), None if not recorded.
     """
 
     path: Path
@@ -94,6 +98,7 @@ class FitResult:
     control: Mesh
     frames: dict[str, Mesh] = field(default_factory=dict)
     raw: dict[str, Any] = field(default_factory=dict)
+    sequence: Path | None = None
 
     @property
     def kappa(self) -> np.ndarray:
@@ -312,7 +317,7 @@ def write_fit(
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "method": outcome.method,
-        "sequence": data.source,
+        "sequence": str(Path(data.source).resolve()) if data.source else data.source,
         "handedness": data.handedness,
         "handedness_source": hand_src,
         "stems": list(data.stems),
@@ -356,6 +361,28 @@ def write_fit(
 
 
 # -- reading ------------------------------------------------------------------------------------
+def sequence_path(fit_dir: str | Path, recorded: Any) -> Path | None:
+    """The sequence folder recorded in a fit's result.json (``"sequence"``), or None.
+
+    An absolute path (what :func:`write_fit` stores) is returned as it is.  A relative
+    one (results of earlier versions: relative to the working directory of the fit) is
+    taken relative to the current directory if it is a folder there, else against the
+    fit folder and each folder above it (the fit's working directory usually held
+    the fit), the first that is a folder; failing all, as recorded (the caller reports
+    it missing).
+    """
+    if not isinstance(recorded, str) or not recorded:
+        return None
+    rec = Path(recorded)
+    if rec.is_absolute() or rec.is_dir():
+        return rec
+    here = Path(fit_dir).resolve()
+    for base in (here, *here.parents):
+        if (base / rec).is_dir():
+            return base / rec
+    return rec
+
+
 def read_fit(out: str | Path) -> FitResult:
     """Read a fit folder written by :func:`write_fit`.
 
@@ -402,5 +429,5 @@ def read_fit(out: str | Path) -> FitResult:
         versions=doc.get("versions", {}), config=doc.get("config", {}),
         history=doc.get("history", []), extra=doc.get("extra", {}),
         rest=(rest.vertices, rest.faces), control=(control.vertices, control.faces),
-        frames=frames, raw=doc,
+        frames=frames, raw=doc, sequence=sequence_path(out, doc.get("sequence")),
     )

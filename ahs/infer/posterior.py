@@ -12,14 +12,17 @@ Stages (each announced on stderr):
 5. diagnostics (tau, acceptance, ESS, split R-hat), burn-in and thinning from tau, and
    the outputs:
 
-``posterior/chain.h5`` (the chain), ``posterior.nc`` (ArviZ InferenceData),
+``posterior/chain.h5`` (the chain, emcee's HDF5 layout in its default group ``mcmc``),
+``posterior.nc`` (ArviZ InferenceData),
 ``summary.json`` (per parameter and per derived quantity: mean, sd, 5/50/95 %
 quantiles, tau, ESS, R-hat; ``bone_lengths_mm``: every bone of ``result.json`` with
 mean, sd and its 5/25/50/75/95 % quantiles in mm (CONTRACT.md), and
 ``bone_lengths_mm_laplace`` the same from the Laplace comparator; against the ground
 truth when the sequence has ``gt/``), ``corner.png`` (the derived quantities, mm) and
-``surface_sd.ply`` (the rest limit surface coloured by the per-vertex posterior
-standard deviation, mm; also stored as a vertex property ``sd_mm``).
+``surface_sd.ply`` (the rest limit surface, metres, with the per-vertex posterior
+standard deviation in mm as the float32 vertex property ``quality``, which MeshLab and
+pymeshlab read as the vertex quality, and uchar ``red green blue`` per face: viridis of
+the mean sd of the face's vertices; libigl reads the file too).
 """
 
 from __future__ import annotations
@@ -175,7 +178,11 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     except ValueError as exc:
         raise InputError(f"--walkers: {exc}") from None
     fit = read_fit(fit_dir)
-    seq = Path(seq_path) if seq_path is not None else Path(str(fit.raw.get("sequence", "")))
+    # result.json holds the sequence's absolute path; a relative one (earlier versions)
+    # is found against the working directory, then the fit folder (read_fit).
+    seq = Path(seq_path) if seq_path is not None else fit.sequence
+    if seq is None:
+        raise InputError("the fit records no sequence (pass --seq)", Path(fit_dir) / "result.json")
     if not seq.is_dir():
         raise InputError(f"the fitted sequence {seq} is not there (pass --seq)", Path(fit_dir) / "result.json")
     out = Path(fit_dir) / "posterior"
@@ -337,10 +344,16 @@ def _surface_sd(model, space: ShapeSpace, flat: np.ndarray, n: int, seed: int, p
     surf = np.stack([tess.W @ space.core(flat[i]) for i in pick])  # (n, P, 3)
     sd_mm = 1e3 * np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=2), axis=0))
     mean = surf.mean(axis=0)
+    # The sd is the vertex ``quality`` (float32: MeshLab's and pymeshlab's vertex quality);
+    # the colours go on the faces (the mean sd of their vertices), because libigl cannot
+    # read uint8 vertex colours beside a float vertex property (ahs.io.ply).
     # matplotlib's colormaps are defined in sRGB: the bytes are display values.
     top = max(float(np.percentile(sd_mm, 99)), 1e-9)
-    rgb = matplotlib.colormaps["viridis"](np.clip(sd_mm / top, 0, 1))[:, :3]
-    write_ply(path, mean, tess.triangles, colors=np.round(255 * rgb).astype(np.uint8),
-              scalars={"sd_mm": sd_mm}, comment=f"rest pose; colour: posterior sd 0..{top:.3f} mm (viridis)")
+    sd_face = sd_mm[tess.triangles].mean(axis=1)
+    rgb = matplotlib.colormaps["viridis"](np.clip(sd_face / top, 0, 1))[:, :3]
+    write_ply(path, mean, tess.triangles, scalars={"quality": sd_mm},
+              face_colors=np.round(255 * rgb).astype(np.uint8),
+              comment=f"rest pose; vertex quality: posterior sd (mm); face colour: the mean sd of its "
+                      f"vertices, 0..{top:.3f} mm (viridis)")
     doc["surface_sd_mm"] = {"mean": float(sd_mm.mean()), "p95": float(np.percentile(sd_mm, 95)),
                             "max": float(sd_mm.max()), "samples": int(len(pick))}

@@ -3,8 +3,12 @@
 The sampler is emcee's :class:`emcee.EnsembleSampler` (Foreman-Mackey et al. 2013,
 PASP 125, 306) with its default stretch move (Goodman & Weare 2010, CAMCoS 5, 65).
 Every step is written to an HDF5 file by :class:`emcee.backends.HDFBackend`
-(group ``"chain"``), so a killed run loses at most the step in flight and
-:func:`run_sampler` called again with the same arguments continues it.
+(group ``"mcmc"``, emcee's default name, so ``emcee.backends.HDFBackend(path,
+read_only=True)`` opens the file as it is), so a killed run loses at most the step in
+flight and :func:`run_sampler` called again with the same arguments continues it.
+Files of earlier versions keep the chain in a group ``"chain"``: :func:`load_chain`
+reads them, and :func:`run_sampler` resumes them after renaming that group to
+``"mcmc"`` (the data are kept as they are).
 
 Reproducibility: the initial Gaussian ball and the sampler's random stream are both
 derived from ``SamplerConfig.seed`` (two children of one ``numpy.random.SeedSequence``).
@@ -19,7 +23,7 @@ File layout (``backend_path``)::
                              config (JSON), emcee_version, resumed_from (start iteration of
                              the latest call), n_log_prob_evals, nan_count, elapsed_s
                              (cumulative, flushed at every ~10 % checkpoint and at the end)
-    /chain            emcee's group: chain (iterations, walkers, ndim),
+    /mcmc             emcee's group: chain (iterations, walkers, ndim),
                       log_prob (iterations, walkers), accepted (walkers,), attrs
                       iteration, random_state_*
 
@@ -55,7 +59,8 @@ __all__ = [
     "run_sampler",
 ]
 
-GROUP = "chain"
+GROUP = "mcmc"  # emcee's default HDFBackend name
+LEGACY_GROUPS = ("chain",)  # the group's name in files of earlier versions
 FORMAT_VERSION = 1
 THIN_RULES = ("half_tau",)
 _MAX_INIT_REDRAWS = 100
@@ -238,10 +243,32 @@ def _read_state(path: Path) -> tuple[int, dict[str, Any]]:
     try:
         with h5py.File(path, "r") as f:
             attrs = dict(f.attrs)
-            it = int(f[GROUP].attrs.get("iteration", 0)) if GROUP in f else 0
+            g = _chain_group(f)
+            it = int(f[g].attrs.get("iteration", 0)) if g is not None else 0
     except (OSError, KeyError) as e:
         raise ChainFileError(f"cannot read the chain file ({e}); move it away to start over", path) from e
     return it, attrs
+
+
+def _chain_group(f: h5py.File) -> str | None:
+    """The name of the group holding the chain in an open file (``"mcmc"``, or the
+    legacy ``"chain"``), or None if it has neither."""
+    for name in (GROUP, *LEGACY_GROUPS):
+        if isinstance(f.get(name), h5py.Group):
+            return name
+    return None
+
+
+def _migrate_legacy_group(path: Path) -> None:
+    """Rename an earlier version's ``"chain"`` group to ``"mcmc"`` before writing to it
+    (an HDF5 link rename: the datasets and emcee's attributes are kept as they are)."""
+    if not path.exists():
+        return
+    with h5py.File(path, "r") as f:
+        g = _chain_group(f)
+    if g is not None and g != GROUP:
+        with h5py.File(path, "a") as f:
+            f.move(g, GROUP)
 
 
 def _check_resumable(path: Path, attrs: dict[str, Any], want: dict[str, Any]) -> None:
@@ -319,9 +346,11 @@ def run_sampler(
 
     start, attrs = _read_state(path)
     want = {"walkers": config.walkers, "ndim": ndim, "names": names_t, "seed": config.seed}
-    backend = emcee.backends.HDFBackend(str(path), name=GROUP)
     if start > 0:
         _check_resumable(path, attrs, want)
+    _migrate_legacy_group(path)  # after the checks: a refused file is left untouched
+    backend = emcee.backends.HDFBackend(str(path), name=GROUP)
+    if start > 0:
         prior = (float(attrs.get("elapsed_s", 0.0)), int(attrs.get("n_log_prob_evals", 0)),
                  int(attrs.get("nan_count", 0)))
     else:
@@ -392,7 +421,8 @@ def _readonly(a: NDArray[Any]) -> NDArray[Any]:
 
 
 def load_chain(path: str | Path) -> SamplerRun:
-    """Read a chain file written by :func:`run_sampler` (read-only).
+    """Read a chain file written by :func:`run_sampler` (read-only; the group
+    ``"mcmc"``, or ``"chain"`` in files of earlier versions).
 
     Raises ChainFileError (a ValueError) if the file is missing, unreadable or holds
     no iterations.
@@ -404,7 +434,7 @@ def load_chain(path: str | Path) -> SamplerRun:
     if it <= 0:
         raise ChainFileError("holds no stored iterations", path)
     with h5py.File(path, "r") as f:
-        g = f[GROUP]
+        g = f[_chain_group(f)]
         chain = np.asarray(g["chain"][:it], dtype=np.float64)
         lp = np.asarray(g["log_prob"][:it], dtype=np.float64)
         accepted = np.asarray(g["accepted"][...], dtype=np.float64)

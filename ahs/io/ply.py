@@ -1,8 +1,17 @@
 """PLY meshes on disk: binary little-endian, readable by libigl, pymeshlab and MeshLab.
 
 Vertices are stored as float64 ``x y z`` (metres, see CONTRACT.md), faces as an
-int32 ``vertex_indices`` list; optional per-vertex ``red green blue`` (uint8) and
-any number of extra float32 per-vertex scalar properties (for example ``std_mm``).
+int32 ``vertex_indices`` list; optional per-vertex ``red green blue`` (uint8), any
+number of extra float32 per-vertex scalar properties (``quality`` is the one MeshLab
+and pymeshlab read as the vertex quality; others, for example ``std_mm``, they drop),
+and optional per-face ``red green blue`` (uint8) after ``vertex_indices``.
+
+libigl (``igl.read_triangle_mesh``, libigl 2.6) reads every vertex property other than
+``x y z``, ``nx ny nz`` and texture coordinates as one block, which tinyply allows only
+if they share one type: a file with uint8 vertex colours *and* float32 vertex scalars
+makes it fail, and its error path then frees a file twice (the process aborts).  For a
+file that libigl must open, give float scalars with face colours, or vertex colours
+without scalars, never both in the vertex element.
 """
 
 from __future__ import annotations
@@ -25,14 +34,17 @@ class PlyMesh:
     Attributes:
         vertices: (V, 3) float64, metres.
         faces: (F, 3) int64, counter-clockwise seen from outside.
-        colors: optional (V, 3) uint8 sRGB colours.
-        scalars: extra per-vertex float arrays of shape (V,), by property name.
+        colors: optional (V, 3) uint8 sRGB vertex colours.
+        scalars: extra per-vertex float arrays of shape (V,), by property name
+            (``quality``: MeshLab's vertex quality).
+        face_colors: optional (F, 3) uint8 sRGB face colours.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     colors: np.ndarray | None = None
     scalars: dict[str, np.ndarray] = field(default_factory=dict)
+    face_colors: np.ndarray | None = None
 
 
 def write_ply(
@@ -42,6 +54,7 @@ def write_ply(
     colors: npt.ArrayLike | None = None,
     scalars: dict[str, npt.ArrayLike] | None = None,
     comment: str | None = None,
+    face_colors: npt.ArrayLike | None = None,
 ) -> None:
     """Write a triangle mesh atomically.
 
@@ -49,9 +62,12 @@ def write_ply(
         path: target file.
         vertices: (V, 3) positions in metres.
         faces: (F, 3) vertex indices.
-        colors: optional (V, 3) uint8 colours.
-        scalars: optional per-vertex scalars, each (V,).
+        colors: optional (V, 3) uint8 vertex colours.
+        scalars: optional per-vertex scalars, each (V,), stored as float32 in this
+            order after the colours; name one ``quality`` for MeshLab's vertex quality.
+            With ``colors`` as well, libigl cannot read the file (module docstring).
         comment: optional header comment (e.g. "rest pose").
+        face_colors: optional (F, 3) uint8 face colours.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -59,6 +75,9 @@ def write_ply(
         raise ValueError(f"vertices must be (V, 3), got {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces must be (F, 3), got {f.shape}")
+    fcols = None if face_colors is None else np.asarray(face_colors, dtype=np.uint8)
+    if fcols is not None and fcols.shape != (len(f), 3):
+        raise ValueError(f"face_colors must be (F, 3) = {(len(f), 3)}, got {fcols.shape}")
     fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
     cols = None if colors is None else np.asarray(colors, dtype=np.uint8)
     if cols is not None:
@@ -71,8 +90,13 @@ def write_ply(
         vert["red"], vert["green"], vert["blue"] = cols[:, 0], cols[:, 1], cols[:, 2]
     for k, s in extra.items():
         vert[k] = s
-    face = np.empty(len(f), dtype=[("vertex_indices", "i4", (3,))])
+    face_fields = [("vertex_indices", "i4", (3,))]
+    if fcols is not None:
+        face_fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    face = np.empty(len(f), dtype=face_fields)
     face["vertex_indices"] = f.astype(np.int32)
+    if fcols is not None:
+        face["red"], face["green"], face["blue"] = fcols[:, 0], fcols[:, 1], fcols[:, 2]
     ply = PlyData(
         [PlyElement.describe(vert, "vertex"), PlyElement.describe(face, "face")],
         text=False,
@@ -96,9 +120,11 @@ def read_ply(path: str | Path) -> PlyMesh:
         ply = PlyData.read(str(path))
         vert = ply["vertex"].data
         v = np.stack([vert["x"], vert["y"], vert["z"]], axis=1).astype(np.float64)
-        face_prop = ply["face"].data.dtype.names[0]
-        f = np.stack([np.asarray(x) for x in ply["face"].data[face_prop]]) if len(
-            ply["face"].data) else np.zeros((0, 3), np.int64)
+        fdata = ply["face"].data
+        fnames = fdata.dtype.names
+        face_prop = next((n for n in ("vertex_indices", "vertex_index") if n in fnames), fnames[0])
+        f = np.stack([np.asarray(x) for x in fdata[face_prop]]) if len(
+            fdata) else np.zeros((0, 3), np.int64)
     except (PlyParseError, KeyError, ValueError, IndexError, OSError) as exc:
         raise InputError(f"not a readable triangle PLY ({exc})", path) from None
     if f.ndim != 2 or f.shape[1] != 3:
@@ -107,6 +133,9 @@ def read_ply(path: str | Path) -> PlyMesh:
     colors = None
     if all(c in names for c in ("red", "green", "blue")):
         colors = np.stack([vert["red"], vert["green"], vert["blue"]], axis=1).astype(np.uint8)
+    face_colors = None
+    if all(c in fnames for c in ("red", "green", "blue")):
+        face_colors = np.stack([fdata["red"], fdata["green"], fdata["blue"]], axis=1).astype(np.uint8)
     skip = {"x", "y", "z", "red", "green", "blue"}
     scalars = {k: np.asarray(vert[k], dtype=np.float64) for k in names if k not in skip}
-    return PlyMesh(v, f.astype(np.int64), colors, scalars)
+    return PlyMesh(v, f.astype(np.int64), colors, scalars, face_colors)

@@ -86,8 +86,13 @@ def _method(m: str) -> str:
 
 # -- pictures of one fit -----------------------------------------------------------------------
 def _sequence_of(fit_dir: Path, doc: dict[str, Any]) -> Path | None:
-    """The fitted sequence: as recorded, or beside the study (``sequences/<name>``)."""
-    seq = Path(str(doc.get("sequence", "")))
+    """The fitted sequence: as recorded (:func:`ahs.fit.result.sequence_path`), or beside
+    the study (``sequences/<name>``)."""
+    from ahs.fit.result import sequence_path
+
+    seq = sequence_path(fit_dir, doc.get("sequence"))
+    if seq is None:
+        return None
     if seq.is_dir():
         return seq
     cand = fit_dir.parent.parent / "sequences" / seq.name
@@ -218,7 +223,7 @@ def posterior_section(sec: Section, fit_dir: Path) -> None:
             "where simulated), pairwise samples below."), alt="corner plot")
     if (pdir / "surface_sd.ply").is_file():
         m = read_ply(pdir / "surface_sd.ply")
-        sd = m.scalars.get("sd_mm")
+        sd = m.scalars.get("quality", m.scalars.get("sd_mm"))  # "sd_mm" in files of earlier versions
         if sd is not None:
             colours, lo, hi = fg.sequential_colours(np.asarray(sd))
             sec.figure(render_mesh_png(m.vertices, m.faces, width=420, height=320, colors=colours, **REST_VIEW),

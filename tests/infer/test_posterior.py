@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -127,7 +128,9 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     for name in bone_names:  # the posterior is centred near the fit (a MAP in its neighbourhood)
         assert abs(doc["bone_lengths_mm"][name]["q50"] - fit_len[name]) < 5 * doc["bone_lengths_mm"][name]["sd"] + 0.5
     ply = read_ply(post / "surface_sd.ply")
-    assert ply.colors is not None and "sd_mm" in ply.scalars and np.all(ply.scalars["sd_mm"] >= 0)
+    assert ply.face_colors is not None and ply.face_colors.shape == ply.faces.shape
+    assert ply.scalars["quality"].shape == (len(ply.vertices),) and np.all(ply.scalars["quality"] >= 0)
+    assert np.max(ply.scalars["quality"]) == pytest.approx(doc["surface_sd_mm"]["max"], rel=1e-6)
     import arviz as az
 
     idata = az.from_netcdf(post / "posterior.nc")
@@ -183,3 +186,91 @@ def test_bone_length_stats_known_quantiles_and_coverage():
     assert not st["b"]["in50"] and not st["b"]["in90"]  # 2 sd from the mean
     with pytest.raises(ValueError):
         bone_length_stats(L, ["a"])
+
+
+def test_surface_sd_ply_opens_in_libigl_and_pymeshlab(case, tmp_path):
+    """surface_sd.ply: libigl loads it (in a child process: a crash fails the test, not
+    pytest); pymeshlab reads the sd as the vertex quality and the face colours."""
+    import subprocess
+    import sys
+
+    from ahs.infer.posterior import _surface_sd
+    from ahs.io.ply import read_ply
+
+    pytest.importorskip("igl")
+    pymeshlab = pytest.importorskip("pymeshlab")
+    _, _, model, _, params, _ = case
+    space = ShapeSpace.around(model, params)
+    flat = np.random.default_rng(3).normal(scale=0.02, size=(40, space.ndim))
+    p = tmp_path / "surface_sd.ply"
+    doc: dict = {}
+    _surface_sd(model, space, flat, len(flat), 0, p, doc)  # every draw: the sd is order-free
+    tess = model.tessellation(3)
+    surf = np.stack([tess.W @ space.core(z) for z in flat])
+    sd = 1e3 * np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=2), axis=0))
+    V, F = surf.mean(axis=0), tess.triangles
+    assert sd.min() > 0 and doc["surface_sd_mm"]["max"] == pytest.approx(sd.max())
+
+    header = p.read_bytes().split(b"end_header", 1)[0].decode("ascii")
+    assert "property float quality" in header and "sd_mm" not in header
+    assert "property uchar red" in header.split("element face", 1)[1]  # colours on the faces only
+
+    code = ("import sys, igl\n"
+            "V, F = igl.read_triangle_mesh(sys.argv[1])[:2]\n"
+            "print(V.shape[0], V.shape[1], F.shape[0], F.shape[1], repr(float(abs(V).max())))\n")
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, f"igl.read_triangle_mesh failed ({r.returncode}): {r.stderr[-2000:]}"
+    assert "error" not in r.stderr.lower(), r.stderr
+    nv, three, nf, three_f, vmax = r.stdout.split()
+    assert (int(nv), int(three), int(nf), int(three_f)) == (len(V), 3, len(F), 3)
+    assert float(vmax) == pytest.approx(float(np.abs(V).max()), rel=1e-12)
+
+    ms = pymeshlab.MeshSet()
+    ms.load_new_mesh(str(p))
+    m = ms.current_mesh()
+    assert (m.vertex_number(), m.face_number()) == (len(V), len(F))
+    np.testing.assert_allclose(m.vertex_matrix(), V, atol=1e-6)
+    np.testing.assert_array_equal(m.face_matrix(), F)
+    quality = m.vertex_scalar_array() if hasattr(m, "vertex_scalar_array") else m.vertex_quality_array()
+    np.testing.assert_allclose(quality, sd.astype(np.float32), rtol=1e-6)
+    assert m.has_face_color() and not m.has_vertex_color()
+    ply = read_ply(p)  # ahs's own reader: the same values back
+    np.testing.assert_allclose(ply.scalars["quality"], sd, rtol=1e-6)
+    np.testing.assert_array_equal(np.round(255 * m.face_color_matrix()[:, :3]), ply.face_colors)
+    assert np.all(m.face_color_matrix()[:, 3] == 1.0)
+    assert len(np.unique(ply.face_colors, axis=0)) > 10  # the colour map, not one flat colour
+
+
+def test_result_json_records_the_absolute_sequence_and_sample_runs_from_elsewhere(tmp_path, monkeypatch):
+    """``ahs fit seq --out fit`` with relative paths records the sequence's absolute path,
+    so ``ahs sample FIT`` works from another folder; a relative path of an earlier
+    version is found against the fit folder when it is not there from the current one."""
+    from ahs.cli import main
+    from ahs.fit.result import read_fit, sequence_path
+
+    proj, elsewhere = tmp_path / "proj", tmp_path / "elsewhere"
+    proj.mkdir()
+    elsewhere.mkdir()
+    monkeypatch.chdir(proj)
+    assert main(["simulate", "--out", "seq", "--frames", "2", "--density", "2"]) == 0
+    assert main(["fit", "seq", "--out", "fit", "--quiet", "--set", "data.n_points=100", "--set",
+                 "correspondence.stages=[{name='pose',unknowns=['theta','corr'],max_iterations=2}]"]) == 0
+    rj = proj / "fit" / "result.json"
+    recorded = json.loads(rj.read_text())["sequence"]
+    assert recorded == str((proj / "seq").resolve()) and Path(recorded).is_absolute()
+
+    monkeypatch.chdir(elsewhere)
+    assert read_fit(proj / "fit").sequence == (proj / "seq").resolve()
+    assert main(["sample", str(proj / "fit"), "--steps", "30", "--walkers", "16", "--quiet"]) == 0
+    assert json.loads((proj / "fit" / "posterior" / "summary.json").read_text())["iterations"] == 30
+
+    # A result of an earlier version: the path as given to ahs fit, relative to its cwd.
+    doc = json.loads(rj.read_text())
+    doc["sequence"] = "seq"
+    rj.write_text(json.dumps(doc))
+    assert read_fit(proj / "fit").sequence == (proj / "seq").resolve()  # found beside the fit
+    assert main(["sample", str(proj / "fit"), "--steps", "30", "--walkers", "16", "--quiet", "--force"]) == 0
+    (elsewhere / "seq").mkdir()  # relative to the current directory, when it is there, first
+    assert sequence_path(proj / "fit", "seq") == Path("seq")
+    assert sequence_path(proj / "fit", "no/such") == Path("no/such")  # the caller reports it missing
+    assert sequence_path(proj / "fit", None) is None and sequence_path(proj / "fit", "") is None

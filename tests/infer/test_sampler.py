@@ -99,7 +99,7 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     def stored() -> int:  # without HDF5 file locking, so the writer never fails to open it
         try:
             with h5py.File(path, "r", locking=False) as f:
-                return int(f["chain"].attrs["iteration"])
+                return int(f["mcmc"].attrs["iteration"])
         except (OSError, KeyError):
             return -1
 
@@ -243,3 +243,42 @@ def test_walkers_vs_ndim(tmp_path: Path) -> None:
         run_sampler(lambda x: -0.5 * np.sum(x**2, axis=1), np.zeros(4), 1.0, quiet(walkers=6, steps=5),
                     tmp_path / "w.h5")
     assert not (tmp_path / "w.h5").exists()
+
+
+def test_chain_file_opens_with_emcee_defaults(tmp_path: Path) -> None:
+    """emcee's own reader, with its default group name, opens the chain file as it is."""
+    import emcee
+
+    model = LinearGaussian()
+    p = tmp_path / "chain.h5"
+    run = run_sampler(model, model.mean, model.sd, quiet(walkers=8, steps=30, seed=5), p)
+    be = emcee.backends.HDFBackend(str(p), read_only=True)  # name="mcmc", emcee's default
+    assert be.iteration == 30
+    assert be.get_chain().shape == (30, 8, 3)
+    np.testing.assert_array_equal(be.get_chain(), run.chain)
+    np.testing.assert_array_equal(be.get_log_prob(), run.log_prob)
+    np.testing.assert_allclose(be.accepted / be.iteration, run.acceptance_fraction)
+
+
+def test_legacy_chain_group_is_read_and_resumed(tmp_path: Path) -> None:
+    """A file of an earlier version (the group named "chain") is read as it is and, when
+    resumed, continues the same chain in the group "mcmc"; no step is lost."""
+    import emcee
+
+    model = LinearGaussian()
+    cfg20, cfg40 = quiet(walkers=8, steps=20, seed=9), quiet(walkers=8, steps=40, seed=9)
+    p = tmp_path / "old.h5"
+    run_sampler(model, model.mean, model.sd, cfg20, p)
+    with h5py.File(p, "a") as f:  # the layout written before: group "chain"
+        f.move("mcmc", "chain")
+    old = load_chain(p)
+    assert old.iterations == 20 and old.chain.shape == (20, 8, 3)
+    run = run_sampler(model, model.mean, model.sd, cfg40, p)
+    assert run.resumed_from == 20 and run.iterations == 40
+    np.testing.assert_array_equal(run.chain[:20], old.chain)
+    ref = run_sampler(model, model.mean, model.sd, cfg40, tmp_path / "ref.h5")
+    np.testing.assert_array_equal(run.chain, ref.chain)  # the resumed chain is the uninterrupted one
+    with h5py.File(p, "r") as f:
+        assert "mcmc" in f and "chain" not in f
+    be = emcee.backends.HDFBackend(str(p), read_only=True)
+    assert be.iteration == 40 and be.get_chain().shape == (40, 8, 3)

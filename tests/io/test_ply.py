@@ -55,3 +55,28 @@ def test_write_json_refuses_nan(tmp_path):
         write_json(tmp_path / "x.json", {"a": float("nan")})
     assert not (tmp_path / "x.json").exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_quality_and_face_colours_round_trip_and_open_in_libigl(tmp_path, rng):
+    """Float vertex scalars with uint8 face colours: read back by read_ply, and by libigl
+    (in a child process: its reader aborts the process on files it rejects)."""
+    import subprocess
+    import sys
+
+    V = rng.normal(size=(12, 3))
+    F = rng.integers(0, 12, size=(20, 3))
+    q = rng.random(12)
+    FC = rng.integers(0, 256, size=(20, 3)).astype(np.uint8)
+    p = tmp_path / "q.ply"
+    write_ply(p, V, F, scalars={"quality": q}, face_colors=FC, comment="quality: sd (mm)")
+    m = read_ply(p)
+    assert np.array_equal(m.vertices, V) and np.array_equal(m.faces, F)
+    assert m.colors is None and np.array_equal(m.face_colors, FC)
+    assert list(m.scalars) == ["quality"] and np.allclose(m.scalars["quality"], q.astype(np.float32), rtol=0)
+    with pytest.raises(ValueError, match="face_colors"):
+        write_ply(tmp_path / "bad.ply", V, F, face_colors=FC[:5])
+    pytest.importorskip("igl")
+    code = "import sys, igl; V, F = igl.read_triangle_mesh(sys.argv[1])[:2]; print(V.shape[0], F.shape[0])"
+    r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["12", "20"]

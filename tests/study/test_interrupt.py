@@ -49,7 +49,7 @@ def _start(cfg: Path, out: Path) -> subprocess.Popen:
 def _iterations(chain: Path) -> int:
     try:
         with h5py.File(chain, "r", locking=False) as f:
-            return int(f["chain"].attrs["iteration"])
+            return int(f["mcmc"].attrs["iteration"])
     except (OSError, KeyError):
         return 0
 
@@ -87,7 +87,7 @@ def test_kill_9_during_a_study_and_its_sampling_then_resume(tmp_path):
     assert 200 <= n_killed < STEPS
     assert not final.parent.exists(), "a posterior/ folder before the chain was done"
     with h5py.File(chain, "r", locking=False) as f:
-        before = np.array(f["chain"]["chain"][:n_killed])
+        before = np.array(f["mcmc"]["chain"][:n_killed])
 
     # 3. The rerun finishes: nothing finished is redone, the chain continues.
     proc = _start(cfg, tmp_path)
@@ -98,8 +98,8 @@ def test_kill_9_during_a_study_and_its_sampling_then_resume(tmp_path):
     assert corr.stat().st_mtime_ns == stamp
     assert not chain.parent.exists()
     with h5py.File(final, "r") as f:
-        assert int(f["chain"].attrs["iteration"]) == STEPS
-        after = np.array(f["chain"]["chain"][:n_killed])
+        assert int(f["mcmc"].attrs["iteration"]) == STEPS
+        after = np.array(f["mcmc"]["chain"][:n_killed])
     np.testing.assert_array_equal(after, before)
     assert (root / "fits" / "s3_left_both" / "posterior" / "summary.json").is_file()
     # No temporaries of killed writers are left in the outputs.
