@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from plyfile import PlyData, PlyElement, PlyParseError
+from plyfile import PlyData, PlyElement, PlyElementParseError, PlyParseError
 
 from ahs.errors import InputError
 from ahs.io.atomic import atomic_path
@@ -107,6 +107,10 @@ def write_ply(
         ply.write(str(tmp))
 
 
+#: The face-list properties read as fixed-length (3) arrays when every face is a triangle.
+_TRIANGLE_LISTS = {"face": {"vertex_indices": 3, "vertex_index": 3}}
+
+
 def read_ply(path: str | Path) -> PlyMesh:
     """Read a triangle mesh written by :func:`write_ply` (or any triangle PLY).
 
@@ -117,14 +121,24 @@ def read_ply(path: str | Path) -> PlyMesh:
     if not path.is_file():
         raise InputError("no such file", path)
     try:
-        ply = PlyData.read(str(path))
+        try:
+            # Triangles: plyfile reads the faces as one array (it checks every list's
+            # length); per face in Python it takes 25 ms for a 100k-triangle hand.
+            ply = PlyData.read(str(path), known_list_len=_TRIANGLE_LISTS)
+        except PlyElementParseError:
+            ply = PlyData.read(str(path))  # not all triangles, or not binary: said below
         vert = ply["vertex"].data
         v = np.stack([vert["x"], vert["y"], vert["z"]], axis=1).astype(np.float64)
         fdata = ply["face"].data
         fnames = fdata.dtype.names
         face_prop = next((n for n in ("vertex_indices", "vertex_index") if n in fnames), fnames[0])
-        f = np.stack([np.asarray(x) for x in fdata[face_prop]]) if len(
-            fdata) else np.zeros((0, 3), np.int64)
+        col = fdata[face_prop]
+        if not len(fdata):
+            f = np.zeros((0, 3), np.int64)
+        elif col.dtype != object and col.ndim == 2:
+            f = np.array(col, dtype=np.int64)
+        else:
+            f = np.stack([np.asarray(x) for x in col])
     except (PlyParseError, KeyError, ValueError, IndexError, OSError) as exc:
         raise InputError(f"not a readable triangle PLY ({exc})", path) from None
     if f.ndim != 2 or f.shape[1] != 3:

@@ -80,3 +80,26 @@ def test_quality_and_face_colours_round_trip_and_open_in_libigl(tmp_path, rng):
     r = subprocess.run([sys.executable, "-c", code, str(p)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["12", "20"]
+
+
+@pytest.mark.parametrize("kind", ["quads", "mixed", "ascii"])
+def test_faces_other_than_binary_triangles(tmp_path, kind):
+    # The fast path reads triangle lists as one array; anything else takes the general
+    # reader: ASCII triangles read the same, polygons are refused with one line.
+    from plyfile import PlyData, PlyElement
+
+    from ahs.errors import InputError
+    from ahs.io.ply import read_ply
+
+    V = np.array([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    faces = {"quads": [[0, 1, 2, 3]], "mixed": [[0, 1, 2], [0, 1, 2, 3]], "ascii": [[0, 1, 2], [0, 2, 3]]}[kind]
+    F = np.empty(len(faces), dtype=[("vertex_indices", object)])
+    F["vertex_indices"] = [np.array(f, dtype=np.int32) for f in faces]
+    p = tmp_path / f"{kind}.ply"
+    PlyData([PlyElement.describe(V, "vertex"), PlyElement.describe(F, "face")], text=kind == "ascii").write(str(p))
+    if kind == "ascii":
+        m = read_ply(p)
+        assert m.faces.tolist() == faces and m.vertices.shape == (4, 3)
+    else:
+        with pytest.raises(InputError, match=str(p.name)):
+            read_ply(p)
