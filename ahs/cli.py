@@ -27,6 +27,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _build_parser() -> argparse.ArgumentParser:
+    # The fixed sets of values come from where the package defines them (light modules only).
+    from ahs.bench import FIT_SIMULATORS
+    from ahs.export import HANDS, POSES
+    from ahs.fit.types import JACOBIANS, LIKELIHOOD_KINDS, METHODS
+    from ahs.sensor.camera import HANDEDNESS
+    from ahs.sensor.presets import preset_names
+    from ahs.sensor.spec_checks import BACKGROUNDS, NOISES
+    from ahs.study.config import SIMULATORS
+
+    sensors = preset_names()
     p = _Parser(prog="ahs", description="Analysis-by-synthesis hand modelling from depth sequences.")
     p.add_argument("--version", action="version", version=f"ahs {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -37,8 +47,8 @@ def _build_parser() -> argparse.ArgumentParser:
     msub = m.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
     e = msub.add_parser("export", help="write control.ply and surface.ply (metres)")
     e.add_argument("--out", required=True, type=Path, help="output folder")
-    e.add_argument("--hand", default="left", help="left or right (default left)")
-    e.add_argument("--pose", default="rest", help="rest or random (default rest)")
+    e.add_argument("--hand", default="left", choices=HANDS, help="%(choices)s (default %(default)s)")
+    e.add_argument("--pose", default="rest", choices=POSES, help="%(choices)s (default %(default)s)")
     e.add_argument("--seed", type=int, default=0, help="seed of the random pose")
     e.add_argument("--density", type=int, default=3,
                    help="limit-surface samples per patch edge, density^2 triangles per face (default 3)")
@@ -52,17 +62,19 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--subject-seed", type=int, default=0, help="seed of the subject's hand shape")
     s.add_argument("--motion-seed", type=int, default=0, help="seed of the calibration motion")
     s.add_argument("--frames", type=int, default=15, help="number of frames (default 15)")
-    s.add_argument("--sensor", default="sr300", help="sensor preset: sr300, sr305, kinect_v1, kinect_v2")
-    s.add_argument("--hand", default="left", help="left or right (default left)")
-    s.add_argument("--noise", default="sensor",
-                   help="noise model: sensor (the sensor's own), none, or a preset name")
-    s.add_argument("--background", default="wall", help="wall, table or none (default wall)")
+    s.add_argument("--sensor", default="sr300", choices=sensors,
+                   help="sensor preset: %(choices)s (default %(default)s)")
+    s.add_argument("--hand", default="left", choices=HANDEDNESS, help="%(choices)s (default %(default)s)")
+    s.add_argument("--noise", default="sensor", choices=NOISES,
+                   help="noise model: %(choices)s (default sensor: the sensor preset's own)")
+    s.add_argument("--background", default="wall", choices=BACKGROUNDS,
+                   help="%(choices)s (default %(default)s)")
     s.add_argument("--no-forearm", action="store_true", help="leave out the forearm stub")
     s.add_argument("--density", type=int, default=None,
                    help="limit-surface samples per patch edge (default 3; template simulator only)")
     s.add_argument("--frame-step", type=int, default=8,
                    help="video frames (30 fps) between keyframes; stems are frame numbers (default 8)")
-    s.add_argument("--simulator", default="template", choices=("template", "reference"),
+    s.add_argument("--simulator", default="template", choices=SIMULATORS,
                    help="template: the fitter's own hand model (default); reference: an independent one "
                         "(MakeHuman's full-resolution mesh and skinning, ahs/sensor/reference_sim.py)")
     s.add_argument("--distance", type=float, default=None,
@@ -80,7 +92,7 @@ def _build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="fit the hand model to a depth sequence (CONTRACT.md outputs)")
     f.add_argument("seq", type=Path, help="a sequence folder (CONTRACT.md)")
     f.add_argument("--out", required=True, type=Path, help="the fit folder to write")
-    f.add_argument("--method", default="correspondence", choices=("correspondence", "render", "both"),
+    f.add_argument("--method", default="correspondence", choices=METHODS,
                    help="correspondence (the paper's lifted LM), render (render-and-compare from the automatic initialisation) or both (the first refined by the second)")
     f.add_argument("--config", type=Path, default=None, help="a TOML file of settings ([data], [init], [correspondence], [render])")
     f.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -115,7 +127,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--steps", type=int, default=None, help="ensemble steps (default 4000: about 60 tau of the default posterior)")
     sm.add_argument("--walkers", type=int, default=None, help="walkers (default 32)")
     sm.add_argument("--seed", type=int, default=None, help="seed of the sampler (default 0)")
-    sm.add_argument("--likelihood", default=None, choices=("points", "render"),
+    sm.add_argument("--likelihood", default=None, choices=LIKELIHOOD_KINDS,
                     help="points (linearised point-to-plane, default) or render (render-and-compare, slow)")
     sm.add_argument("--temperature", type=float, default=None, help="likelihood temperature (default 1)")
     sm.add_argument("--seq", type=Path, default=None, help="the fitted sequence, if it has moved")
@@ -128,13 +140,14 @@ def _build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="speed measurements")
     bsub = b.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
     br = bsub.add_parser("render", help="one render-and-compare frame-iteration against one BVH build")
-    br.add_argument("--sensor", default="sr300", help="sensor preset of the simulated frame (default sr300)")
+    br.add_argument("--sensor", default="sr300", choices=sensors,
+                    help="sensor preset of the simulated frame: %(choices)s (default %(default)s)")
     br.add_argument("--level", type=int, default=3, help="tessellation level of the rendered surface (default 3)")
     br.add_argument("--strides", type=int, nargs="+", default=[4, 1],
                     help="render strides to measure (default 4 1: 160x120 and full resolution)")
     br.add_argument("--repeats", type=int, default=20, help="timed repetitions (default 20)")
     br.add_argument("--threads", type=int, default=None, help="Dr.Jit threads (default: all cores)")
-    br.add_argument("--jacobian", default="auto", choices=("auto", "explicit", "operator"),
+    br.add_argument("--jacobian", default="auto", choices=JACOBIANS,
                     help="Jacobian form timed (default auto: what the fitter uses at that resolution)")
     br.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
     br.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
@@ -146,9 +159,9 @@ def _build_parser() -> argparse.ArgumentParser:
                                      "per LM iteration, and the accuracy reached")
     bf.add_argument("--frames", type=int, nargs="+", default=[15, 5], metavar="N",
                     help="frame counts, each simulated and fitted on its own, the larger first (default 15 5)")
-    bf.add_argument("--method", default="both", choices=("correspondence", "render", "both"),
+    bf.add_argument("--method", default="both", choices=METHODS,
                     help="the fit timed, as ahs fit --method (default both)")
-    bf.add_argument("--simulator", default="reference", choices=("reference", "template"),
+    bf.add_argument("--simulator", default="reference", choices=FIT_SIMULATORS,
                     help="reference: an independent hand (default); template: the fitter's own model")
     bf.add_argument("--subject-seed", type=int, default=900, help="seed of the subject's hand shape (default 900)")
     bf.add_argument("--motion-seed", type=int, default=900, help="seed of the motion (default 900)")

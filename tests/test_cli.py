@@ -60,7 +60,7 @@ def test_model_check_reports_micrometres(tmp_path, capsys):
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["model", "export", "--out", "X", "--hand", "middle"], "handedness"),
+        (["model", "export", "--out", "X", "--hand", "middle"], "argument --hand: invalid choice"),
         (["model", "export", "--out", "X", "--pose", "dance"], "pose"),
         (["model", "export", "--out", "X", "--density", "0"], "density"),
         (["model", "check", "NOPE"], "no such file"),
@@ -86,8 +86,6 @@ def test_output_path_that_is_a_file(tmp_path):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["model", "export", "--out", "{tmp}/o", "--hand", "middle"], "unknown handedness"),
-    (["simulate", "--out", "{tmp}/s", "--sensor", "nosuch"], "unknown sensor"),
     (["simulate", "--out", "{tmp}/s", "--frames", "0"], "frames must be between"),
     (["run", "{tmp}/nowhere.toml"], "no such experiment file"),
     (["run", "{repo}/experiments/quickstart.toml", "--smoke", "--outputs", "{tmp}/afile"], "--outputs"),
@@ -100,6 +98,7 @@ def test_output_path_that_is_a_file(tmp_path):
     (["segment", "{tmp}/afile", "--out", "{tmp}/m"], "is a file"),
 ])
 def test_bad_command_lines_give_one_line_and_exit_2(tmp_path, capsys, argv, needle):
+    # (bad values of enumerated options: argparse's choices, test_an_enumerated_option_lists_its_values_in_one_line)
     from ahs.cli import main
 
     (tmp_path / "afile").write_text("x")
@@ -118,3 +117,42 @@ def test_bare_ahs_prints_the_help_and_exits_0(capsys):
         assert command in out
     p = subprocess.run([sys.executable, "-m", "ahs.cli"], capture_output=True, text=True, cwd=REPO)
     assert p.returncode == 0 and p.stdout.startswith("usage: ahs") and p.stderr == "", p.stderr
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["simulate", "--out", "x", "--sensor", "sr999"], "--sensor"),
+    (["simulate", "--out", "x", "--noise", "loud"], "--noise"),
+    (["simulate", "--out", "x", "--background", "sky"], "--background"),
+    (["model", "export", "--out", "x", "--hand", "middle"], "--hand"),
+    (["fit", "seq", "--out", "x", "--method", "guess"], "--method"),
+    (["sample", "fit", "--likelihood", "vibes"], "--likelihood"),
+])
+def test_an_enumerated_option_lists_its_values_in_one_line(argv, option, capsys):
+    from ahs.fit.types import LIKELIHOOD_KINDS, METHODS
+    from ahs.export import HANDS
+    from ahs.sensor.presets import preset_names
+    from ahs.sensor.spec_checks import BACKGROUNDS, NOISES
+
+    allowed = {"--sensor": preset_names(), "--noise": NOISES, "--background": BACKGROUNDS, "--hand": HANDS,
+               "--method": METHODS, "--likelihood": LIKELIHOOD_KINDS}[option]
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"ahs: error: argument {option}: invalid choice")
+    assert all(repr(v) in err for v in allowed)
+
+
+def test_every_enumerated_value_parses():
+    from ahs.cli import _build_parser
+    from ahs.sensor.presets import preset_names
+    from ahs.sensor.spec_checks import BACKGROUNDS, NOISES
+
+    p = _build_parser()
+    for sensor in preset_names():
+        for noise in NOISES:
+            for bg in BACKGROUNDS:
+                a = p.parse_args(["simulate", "--out", "x", "--sensor", sensor, "--noise", noise, "--background", bg])
+                assert (a.sensor, a.noise, a.background) == (sensor, noise, bg)
+    a = p.parse_args(["simulate", "--out", "x"])
+    assert (a.sensor, a.hand, a.noise, a.background, a.simulator) == ("sr300", "left", "sensor", "wall", "template")

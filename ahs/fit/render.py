@@ -33,7 +33,7 @@ from typing import Any, Callable
 from ahs.fit.data import keyframe_gaps
 from ahs.fit.lm import LMConfig, levenberg_marquardt
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
-from ahs.fit.types import FitData, FitOutcome, FitParams
+from ahs.fit.types import JACOBIANS, FitData, FitOutcome, FitParams
 
 __all__ = ["RenderConfig", "RenderFitter", "jacobian_mode"]
 
@@ -82,8 +82,8 @@ class RenderConfig:
     energy: RenderEnergyConfig = field(default_factory=RenderEnergyConfig)
 
     def __post_init__(self) -> None:
-        if self.jacobian not in ("auto", "explicit", "operator"):
-            raise ValueError(f"jacobian must be auto, explicit or operator, got {self.jacobian!r}")
+        if self.jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {self.jacobian!r}")
         if not 0 <= self.iterations <= 10000:
             raise ValueError(f"iterations must be 0..10000, got {self.iterations}")
         bad = set(self.unknowns) - {"core", "kappa", "theta"}

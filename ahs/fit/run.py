@@ -24,10 +24,7 @@ from ahs.fit.init import InitConfig
 from ahs.fit.lm import print_progress
 from ahs.io.outputs import check_output
 from ahs.fit.render import RenderConfig, RenderFitter
-
-#: ``correspondence``: the paper's fit; ``render``: render-and-compare from the automatic
-#: initialisation; ``both``: the correspondence fit refined by render-and-compare.
-METHODS = ("correspondence", "render", "both")
+from ahs.fit.types import METHODS  # defined there (light) for the command line; ahs.fit.run.METHODS stays
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,16 @@ import numpy as np
 
 from ahs.sensor.camera import Intrinsics
 
+#: The fit methods (:func:`ahs.fit.run.run_fit`): ``correspondence``: the paper's fit;
+#: ``render``: render-and-compare from the automatic initialisation; ``both``: the
+#: correspondence fit refined by render-and-compare.  Here, not in :mod:`ahs.fit.run`,
+#: so that the command line can name them without importing the fitters.
+METHODS = ("correspondence", "render", "both")
+#: Jacobian forms of the render fit (:class:`ahs.fit.render.RenderConfig`).
+JACOBIANS = ("auto", "explicit", "operator")
+#: Likelihood kinds of the shape posterior (:class:`ahs.infer.likelihood.LikelihoodConfig`).
+LIKELIHOOD_KINDS = ("points", "render")
+
 
 @dataclass(frozen=True)
 class FrameData:

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ahs.fit.types import FitData
+from ahs.fit.types import LIKELIHOOD_KINDS, FitData
 from ahs.infer.shape_space import ShapeSpace
 from ahs.model import loop
 
@@ -67,8 +67,8 @@ class LikelihoodConfig:
     fd_step: float = 1e-4
 
     def __post_init__(self) -> None:
-        if self.kind not in ("points", "render"):
-            raise ValueError(f"likelihood kind must be 'points' or 'render', got {self.kind!r}")
+        if self.kind not in LIKELIHOOD_KINDS:
+            raise ValueError(f"likelihood kind must be one of {', '.join(LIKELIHOOD_KINDS)}, got {self.kind!r}")
         if not (self.sigma > 0 and self.temperature > 0 and self.points_equivalent > 0 and self.fd_step > 0):
             raise ValueError("sigma, temperature, points_equivalent and fd_step must be positive")
         if self.frames < 0 or self.render_stride < 1:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import json
+import shlex
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -487,7 +488,14 @@ KIND_SECTIONS = {"comparison": comparison_sections, "calibration": calibration_s
                  "convergence": convergence_sections}
 
 
-def study_section(rep: Report, root: Path) -> dict[str, Any]:
+def report_command(inputs: list[Path], out: Path, title: str | None = None) -> str:
+    """The shell command that rebuilds the report of ``inputs`` in ``out`` (with ``--force``,
+    since ``out`` then holds the report)."""
+    args = ["ahs", "report", *map(str, inputs), "--out", str(out)] + (["--title", title] if title else [])
+    return shlex.join([*args, "--force"])
+
+
+def study_section(rep: Report, root: Path, report_cmd: str | None = None) -> dict[str, Any]:
     config = _read_json(root / "config.json")
     summary = _read_json(root / "summary.json")
     cfg = config.get("config", {})
@@ -497,7 +505,8 @@ def study_section(rep: Report, root: Path) -> dict[str, Any]:
     sec = rep.section(f"Study {cfg.get('name', root.name)}")
     src = config.get("source", "")
     sec.paragraph(f"{cfg.get('description', '')} Kind: {kind}. Regenerate with: ahs run {src}"
-                  + (" --smoke" if config.get("smoke") else "") + f"; then ahs report {root}.")
+                  + (" --smoke" if config.get("smoke") else "")
+                  + f"; then {report_cmd or report_command([root], root / 'report')}.")
     KIND_SECTIONS[kind](sec, root, summary)
     return config
 
@@ -532,6 +541,7 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
     check_output(out, "report", force, inputs=guarded)
     names = [p.name for p in paths]
     rep = Report(title or ("ahs report: " + ", ".join(names)))
+    cmd = report_command(paths, out, title)
     provenance = []
     for p, k in zip(paths, kinds):
         # Outputs are ours, but may be edited or truncated by hand: a missing or
@@ -539,7 +549,7 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
         where = p / ("summary.json" if k == "study" else "result.json")
         try:
             if k == "study":
-                provenance.append((p.name, study_section(rep, p)))
+                provenance.append((p.name, study_section(rep, p, cmd)))
             else:
                 fit_section(rep, p)
                 doc = _read_json(p / "result.json")
@@ -548,7 +558,8 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
             raise InputError(f"malformed outputs ({type(exc).__name__}: {exc}); rerun the study or fit", where) from None
     prov = rep.section("Configurations and versions")
     prov.paragraph("The resolved configuration and the software versions that made each input "
-                   f"(report built by ahs {_git(['describe', '--always', '--dirty']) or 'outside a git checkout'}).")
+                   f"(report built by ahs {_git(['describe', '--always', '--dirty']) or 'outside a git checkout'}; "
+                   f"rebuild it with: {cmd}).")
     for name, doc in provenance:
         prov.details(f"{name}: configuration and versions", json.dumps(doc, indent=2, sort_keys=True))
     with atomic_dir(out, kind="report") as tmp:

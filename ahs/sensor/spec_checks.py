@@ -10,22 +10,25 @@ from __future__ import annotations
 from typing import Any
 
 from ahs.errors import InputError
+from ahs.sensor.camera import HANDEDNESS
 from ahs.sensor.noise import NOISE_PRESETS
 from ahs.sensor.presets import preset_names
 
 #: What may be behind the hand.
 BACKGROUNDS = ("wall", "table", "none")
+#: Accepted ``noise`` values: ``sensor`` (the sensor preset's own model) or a noise preset.
+NOISES = ("sensor", *NOISE_PRESETS)
 
 
 def check_sequence_spec(spec: Any) -> None:
     """One-line :class:`InputError` for the first bad common field of a simulation spec:
     hand, background, noise, frames, sensor, frame_step, subject_seed, motion_seed."""
-    if spec.hand not in ("left", "right"):
-        raise InputError(f"unknown handedness {spec.hand!r} (expected left or right)")
+    if spec.hand not in HANDEDNESS:
+        raise InputError(f"unknown handedness {spec.hand!r} (expected {' or '.join(HANDEDNESS)})")
     if spec.background not in BACKGROUNDS:
         raise InputError(f"unknown background {spec.background!r} (expected {', '.join(BACKGROUNDS)})")
-    if spec.noise not in ("sensor", *NOISE_PRESETS):
-        raise InputError(f"unknown noise model {spec.noise!r} (expected sensor, {', '.join(NOISE_PRESETS)})")
+    if spec.noise not in NOISES:
+        raise InputError(f"unknown noise model {spec.noise!r} (expected {', '.join(NOISES)})")
     if not 1 <= spec.frames <= 1000:
         raise InputError(f"frames must be between 1 and 1000, got {spec.frames}")
     if spec.sensor not in preset_names():
