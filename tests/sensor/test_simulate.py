@@ -159,7 +159,7 @@ def test_cli_simulate_and_bad_options(tmp_path):
     assert p.returncode == 0, p.stderr
     s = read_sequence(out)
     assert s.intrinsics.width == 512 and s.intrinsics.handedness == "right" and len(s.stems) == 2
-    for args, needle in [(["--hand", "both"], "handedness"), (["--sensor", "kinect9"], "sensor"),
+    for args, needle in [(["--hand", "both"], "--hand"), (["--sensor", "kinect9"], "sensor"),
                          (["--noise", "loud"], "noise"), (["--frames", "0"], "frames"),
                          (["--background", "sea"], "background")]:
         q = subprocess.run([sys.executable, "-m", "ahs.cli", "simulate", "--out", str(tmp_path / "bad"), *args],
