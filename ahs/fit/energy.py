@@ -182,7 +182,17 @@ class EnergyConfig:
         lambda_m2d: weight of the model-to-data silhouette term (not in the supplement;
             Tkach et al. 2016's E_m2d in 2D): per frame, ``lambda_m2d`` times the mean
             squared pixel distance of the model's surface samples that project outside
-            the observed hand mask to that mask.  0: off (the paper's energy).
+            the observed hand mask to that mask.  0: off (the paper's energy), the
+            default.  Measured at 10 (15 frames, 500 points, ``both``): on five
+            reference-simulator training subjects (101-105, motion 7, 0.7 m)
+            mean rest model 0.88 -> 0.75 mm, bone MAE 1.82 -> 1.51 mm, posed surfaces
+            1.75 -> 1.48 mm and the little finger +6.3 -> +2.8 mm (in the side views
+            ring-finger points had been explained by a stretched little finger: 37-56
+            per frame in four frames of subject 105, whose little finger came out
+            +11.3 mm); but on three template-simulator training subjects it mis-posed
+            frames (posed 0.46 -> 1.20, 1.03 -> 1.35, 0.57 -> 1.28 mm; one frame 5 mm
+            off), the quadratic pull towards the nearest mask pixel being wrong for a
+            finger that is far outside.  100 was no better than 10.
         m2d_dilate_px: the mask is dilated by this many pixels first (segmentation
             and the model's silhouette disagree by a pixel or two at best).
         lambda_global_scale: weight of ``(kappa_0 - 1)^2``, the global scale's pull to

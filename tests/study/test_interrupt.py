@@ -39,11 +39,18 @@ sampler = {{ walkers = 16, steps = {STEPS} }}
     return p
 
 
+def _default_sigint() -> None:
+    # A runner that starts the suite in the background (a shell without job control)
+    # leaves SIGINT ignored, and an ignored signal stays ignored across exec: the study
+    # would never see the Ctrl-C this file sends.  A user's terminal delivers it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(cfg: Path, out: Path) -> subprocess.Popen:
     # A session of its own, so that kill -9 reaches the worker processes too.
     return subprocess.Popen([sys.executable, "-m", "ahs.cli", "run", str(cfg), "--outputs", str(out)],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_sigint)
 
 
 def _iterations(chain: Path) -> int:
