@@ -192,9 +192,20 @@ class EnergyConfig:
             +11.3 mm); but on three template-simulator training subjects it mis-posed
             frames (posed 0.46 -> 1.20, 1.03 -> 1.35, 0.57 -> 1.28 mm; one frame 5 mm
             off), the quadratic pull towards the nearest mask pixel being wrong for a
-            finger that is far outside.  100 was no better than 10.
+            finger that is far outside.  100 was no better than 10.  With a Cauchy
+            kernel of 5 px on the pixel distance (``m2d_sigma_px``) the reference gain
+            mostly stays (rest 0.92 / 0.59 / 0.61 mm on subjects 101 / 103 / 105
+            against 0.93 / 0.78 / 0.98 without the term) and the template-simulator
+            poses suffer less (posed 1.00 / 1.13 / 0.77 mm against 0.46 / 1.03 / 0.57
+            without the term), but one of them still grows its little finger by 6.4
+            mm, so neither is the default yet.
         m2d_dilate_px: the mask is dilated by this many pixels first (segmentation
             and the model's silhouette disagree by a pixel or two at best).
+        m2d_sigma_px: width (pixels) of a Cauchy kernel on each sample's pixel
+            distance ``d``: the sample costs ``sigma^2 log(1 + d^2 / sigma^2)``
+            instead of ``d^2`` (the same for ``d << sigma``), so that a finger far
+            outside the mask, whose nearest mask pixel says nothing about where it
+            belongs, pulls no harder than one a few pixels out.  0: no kernel.
         lambda_global_scale: weight of ``(kappa_0 - 1)^2``, the global scale's pull to
             the template's size; None = lambda_scale (the supplement has one weight for
             every entry of kappa).  Measured on the training subjects: 100 for the
@@ -216,6 +227,7 @@ class EnergyConfig:
     lambda_core_l2: float | None = None
     lambda_m2d: float = 0.0
     m2d_dilate_px: int = 2
+    m2d_sigma_px: float = 0.0
     lambda_global_scale: float | None = None
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
@@ -226,6 +238,8 @@ class EnergyConfig:
             raise ValueError(f"kernel must be 'cauchy', 'geman_mcclure' or 'l2', got {self.kernel!r}")
         if not self.sigma_x > 0 or not self.length_unit > 0:
             raise ValueError("sigma_x and length_unit must be positive")
+        if not self.m2d_sigma_px >= 0:
+            raise ValueError(f"m2d_sigma_px must be >= 0, got {self.m2d_sigma_px}")
         for f in dataclasses.fields(self):
             if f.name.startswith("lambda_"):
                 v = getattr(self, f.name)
@@ -936,7 +950,9 @@ class Problem:
         the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
         centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
         number of samples; so the frame's energy is lambda_m2d times the mean squared
-        pixel distance of its samples outside the silhouette."""
+        pixel distance of its samples outside the silhouette.  With ``m2d_sigma_px``
+        the residual is ``sigma g(s) e`` (``s = |e|^2``, :func:`robust_kernel`, Cauchy),
+        with the exact Jacobian ``sigma (g I + 2 g'(s) e e^T) de``, as the data term."""
         em, sil, cfg = self.em, self.silhouettes, self.cfg
         assert sil is not None and em.m2d_w is not None
         n_s = len(em.m2d_w)
@@ -957,8 +973,14 @@ class Problem:
         k = np.flatnonzero(out)
         q = sil.nearest[f, ri[k], ci[k]].astype(np.float64)  # (n, 2) row, col
         w = np.sqrt(cfg.lambda_m2d / n_s)
-        r = w * np.stack([u[k] - (q[:, 1] + 0.5), v[k] - (q[:, 0] + 0.5)], axis=1)
-        r_out[f, k] = r
+        e = np.stack([u[k] - (q[:, 1] + 0.5), v[k] - (q[:, 0] + 0.5)], axis=1)  # (n, 2) px
+        sig = cfg.m2d_sigma_px
+        if sig > 0:
+            _, g, dg = robust_kernel(np.sum(e * e, axis=1), sig, "cauchy")
+            sg, sdg = sig * g, sig * dg
+            r_out[f, k] = w * sg[:, None] * e
+        else:
+            r_out[f, k] = w * e
         if not jacobian:
             return
         zk, xk = zs[k], x[k]
@@ -967,6 +989,9 @@ class Problem:
         Jp[:, 0, 2] = -sil.fx * xk[:, 0] / zk**2
         Jp[:, 1, 1] = sil.fy / zk
         Jp[:, 1, 2] = -sil.fy * xk[:, 1] / zk**2
+        if sig > 0:
+            M = sg[:, None, None] * np.eye(2) + 2.0 * sdg[:, None, None] * e[:, :, None] * e[:, None, :]
+            Jp = np.matmul(M, Jp)
         ck = cols[k]
         wk = em.m2d_w[k]
         JX = w * Jp[:, :, None, :] * wk[:, None, :, None]  # (n, 2, K, 3)

@@ -322,9 +322,10 @@ def _silhouettes(F, H=120, W=160, pixels=((60, 80),)):
     return en.Silhouettes.from_data(SimpleNamespace(intrinsics=intr, frames=frames), dilate_px=0)
 
 
-def test_m2d_jacobian_matches_differences(hand, rng):
+@pytest.mark.parametrize("sigma_px", [0.0, 3.0])
+def test_m2d_jacobian_matches_differences(hand, rng, sigma_px):
     prob0, st = small_problem(hand, rng)
-    cfg = en.EnergyConfig(lambda_m2d=5.0)
+    cfg = en.EnergyConfig(lambda_m2d=5.0, m2d_sigma_px=sigma_px)
     prob = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, prob0.F, cfg, en.BLOCKS, True,
                       frame_gaps=prob0.frame_gaps, silhouettes=_silhouettes(prob0.F))
     ev = prob.evaluate(st, True)
@@ -359,6 +360,16 @@ def test_m2d_is_zero_inside_the_silhouette_and_the_mean_squared_pixel_distance_o
     d2 = (u - 80.5) ** 2 + (v - 60.5) ** 2
     inside = (np.floor(u) == 80) & (np.floor(v) == 60)
     assert prob.evaluate(st, False)["terms"]["m2d"] == pytest.approx(2.0 * np.mean(np.where(inside, 0.0, d2)))
+    # With the kernel each sample costs sigma^2 log(1 + d^2 / sigma^2): near d^2 close
+    # in, far less for a sample far outside.
+    for sig in (4.0, 40.0):
+        robust = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1,
+                            en.EnergyConfig(lambda_m2d=2.0, m2d_sigma_px=sig), en.BLOCKS, True, silhouettes=one)
+        want = 2.0 * np.mean(np.where(inside, 0.0, sig**2 * np.log1p(d2 / sig**2)))
+        assert robust.evaluate(st, False)["terms"]["m2d"] == pytest.approx(want, rel=1e-9)
+    assert want < 2.0 * np.mean(np.where(inside, 0.0, d2))
+    with pytest.raises(ValueError):
+        en.EnergyConfig(m2d_sigma_px=-1.0)
     # Off by default: the paper's energy.
     assert en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, en.EnergyConfig(), en.BLOCKS, True,
                       silhouettes=one).evaluate(st, False)["terms"]["m2d"] == 0.0
