@@ -35,6 +35,7 @@ bounds small test runs.
 from __future__ import annotations
 
 import json
+import os
 import math
 import sys
 import time
@@ -250,6 +251,32 @@ def _read_state(path: Path) -> tuple[int, dict[str, Any]]:
     return it, attrs
 
 
+def _damage(path: Path) -> str | None:
+    """Why the stored chain of an existing ahs chain file cannot be read back, or None.
+
+    A kill during a step's write (emcee rewrites the random state's attributes every
+    step) can leave HDF5's metadata inconsistent, e.g. "Expected global heap object
+    size does not match" on reading an attribute; the root attributes usually survive.
+    Reads every attribute of the chain's group, the last stored row and ``accepted``.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            g = _chain_group(f)
+            if g is None:
+                return None
+            grp = f[g]
+            for k in list(grp.attrs):
+                grp.attrs[k]
+            it = int(grp.attrs.get("iteration", 0))
+            if it > 0:
+                np.asarray(grp["chain"][it - 1])
+                np.asarray(grp["log_prob"][it - 1])
+            np.asarray(grp["accepted"][...])
+    except (OSError, KeyError, ValueError, RuntimeError) as e:
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
 def _chain_group(f: h5py.File) -> str | None:
     """The name of the group holding the chain in an open file (``"mcmc"``, or the
     legacy ``"chain"``), or None if it has neither."""
@@ -348,6 +375,17 @@ def run_sampler(
     want = {"walkers": config.walkers, "ndim": ndim, "names": names_t, "seed": config.seed}
     if start > 0:
         _check_resumable(path, attrs, want)
+        why = _damage(path)
+        if why is not None:
+            # Our own chain (the checks above read its root attributes), damaged by a
+            # kill mid-write: kept beside, and sampling starts again from the same seed,
+            # which gives the same steps (the initial ball and the moves derive from it).
+            kept = path.with_name(path.name + ".damaged")
+            os.replace(path, kept)
+            warnings.warn(f"{path}: the stored chain cannot be read back ({why}), probably after a kill "
+                          f"during a step's write; kept as {kept.name}, sampling starts again from seed "
+                          f"{config.seed} (the same steps)", stacklevel=2)
+            start, attrs = 0, {}
     _migrate_legacy_group(path)  # after the checks: a refused file is left untouched
     backend = emcee.backends.HDFBackend(str(path), name=GROUP)
     if start > 0:

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import h5py
@@ -123,8 +124,17 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     assert 20 <= k < KILL_CONFIG["steps"]
 
     model = LinearGaussian()
-    run = run_sampler(model, model.mean, model.sd, quiet(**KILL_CONFIG), path, names=KILL_NAMES)
-    assert run.resumed_from == k
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run = run_sampler(model, model.mean, model.sd, quiet(**KILL_CONFIG), path, names=KILL_NAMES)
+    # Resumed where it was killed; or, where the kill landed inside a step's write and
+    # left HDF5's metadata unreadable (seen on a loaded machine), restarted from the
+    # seed with the damaged file kept beside (test_a_damaged_chain_restarts_...).
+    if run.resumed_from == 0:
+        assert path.with_name(path.name + ".damaged").is_file()
+        assert any("cannot be read back" in str(w.message) for w in caught)
+    else:
+        assert run.resumed_from == k
     assert run.iterations == KILL_CONFIG["steps"]
     np.testing.assert_array_equal(run.chain[:k], before.chain)
     np.testing.assert_array_equal(run.log_prob[:k], before.log_prob)
@@ -135,6 +145,27 @@ def test_resume_after_sigkill(tmp_path: Path) -> None:
     # A finished file is left alone.
     again = run_sampler(model, model.mean, model.sd, quiet(**KILL_CONFIG), path, names=KILL_NAMES)
     assert again.resumed_from == again.iterations == KILL_CONFIG["steps"]
+
+
+def test_a_damaged_chain_restarts_from_its_seed_and_is_kept(tmp_path: Path, monkeypatch) -> None:
+    # A kill inside emcee's write of a step can leave an attribute unreadable ("Expected
+    # global heap object size does not match"): such a file is kept as *.damaged and
+    # sampling starts again from the same seed, which gives the same steps.
+    import ahs.infer.sampler as S
+
+    model = LinearGaussian()
+    cfg = quiet(walkers=8, steps=40, seed=5)
+    path = tmp_path / "chain.h5"
+    ref = run_sampler(model, model.mean, model.sd, cfg, tmp_path / "ref.h5")
+    run_sampler(model, model.mean, model.sd, quiet(walkers=8, steps=20, seed=5), path)
+    assert S._damage(path) is None  # an intact file reads back whole
+    stored = path.read_bytes()
+    monkeypatch.setattr(S, "_damage", lambda p: "OSError: Can't synchronously read data (simulated)")
+    with pytest.warns(UserWarning, match="cannot be read back.*kept as chain.h5.damaged"):
+        run = run_sampler(model, model.mean, model.sd, cfg, path)
+    assert run.resumed_from == 0 and run.iterations == 40
+    np.testing.assert_array_equal(run.chain, ref.chain)
+    assert (tmp_path / "chain.h5.damaged").read_bytes() == stored  # kept as it was
 
 
 def test_extend_equals_one_long_run(tmp_path: Path) -> None:
