@@ -148,6 +148,7 @@ from ahs.model.pose_prior import limit_residuals, prior_residuals
 __all__ = [
     "EnergyConfig",
     "TERMS",
+    "robust_jacobian",
     "robust_kernel",
     "EnergyModel",
     "SurfaceBasis",
@@ -311,6 +312,13 @@ def robust_kernel(s: np.ndarray, sigma: float, kind: str) -> tuple[np.ndarray, n
     g = np.sqrt(h) / sigma
     dg = dh / (2.0 * s2 * sigma * np.sqrt(h))
     return x * h, g, dg
+
+
+def robust_jacobian(g: np.ndarray, dg: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """(n, d, d) ``g I + 2 g'(s) e e^T``: the derivative of the robust residual
+    ``g(s) e`` (``s = |e|^2``, :func:`robust_kernel`) with respect to ``e`` (n, d)."""
+    d = e.shape[1]
+    return g[:, None, None] * np.eye(d) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :]
 
 
 # --------------------------------------------------------------------------- #
@@ -709,7 +717,7 @@ class Problem:
             rho, g, dg = robust_kernel(s, cfg.sigma_x, cfg.kernel)
             data_r[idx] = sd * g[:, None] * e
             # Row blocks per point: 3 data rows, 3 normal rows -> d/dX (n, R, K, 3), d/duv (n, R, 2).
-            Mrob = sd * (g[:, None, None] * np.eye(3) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :])
+            Mrob = sd * robust_jacobian(g, dg, e)
             JX_d = -L * Mrob[:, :, None, :] * b.w[:, None, :, None]  # (n,3,K,3)
             Juv_d = -L * np.einsum("nrc,ncj->nrj", Mrob, np.stack([Su, Sv], axis=2))
             use_n = cfg.lambda_norm > 0
@@ -990,8 +998,7 @@ class Problem:
         Jp[:, 1, 1] = sil.fy / zk
         Jp[:, 1, 2] = -sil.fy * xk[:, 1] / zk**2
         if sig > 0:
-            M = sg[:, None, None] * np.eye(2) + 2.0 * sdg[:, None, None] * e[:, :, None] * e[:, None, :]
-            Jp = np.matmul(M, Jp)
+            Jp = np.matmul(robust_jacobian(sg, sdg, e), Jp)
         ck = cols[k]
         wk = em.m2d_w[k]
         JX = w * Jp[:, :, None, :] * wk[:, None, :, None]  # (n, 2, K, 3)

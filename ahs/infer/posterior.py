@@ -247,21 +247,24 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
         _log(f"warning: {w}", False)
     flat = posterior_samples(run, diag)
     doc = summary(run, diag, NAMES)
-    q_mcmc = space.quantities(flat)
+    bone_names = list(model.template.bone_names)
+    # Bone lengths once per draw; the digit and palm lengths are sums and means of them.
+    len_mcmc = space.bone_lengths_mm(flat)
+    q_mcmc = quantities_from_lengths(len_mcmc, bone_names)
     rng = np.random.default_rng(scfg.seed)
     draws_l = rng.multivariate_normal(mean_l, cov_l, size=min(4000, max(len(flat), 500)))
-    q_lap = space.quantities(draws_l)
-    bone_names = list(model.template.bone_names)
+    len_lap = space.bone_lengths_mm(draws_l)
+    q_lap = quantities_from_lengths(len_lap, bone_names)
     truth_len = _truth(seq, bone_names)
     truth = quantities_from_lengths(truth_len, bone_names) if truth_len is not None else None
     # Every bone of result.json (same names, CONTRACT.md), from the MCMC draws; the
     # Laplace approximation's beside it.
-    doc["bone_lengths_mm"] = bone_length_stats(space.bone_lengths_mm(flat), bone_names, truth_len)
-    doc["bone_lengths_mm_laplace"] = bone_length_stats(space.bone_lengths_mm(draws_l), bone_names, truth_len)
+    doc["bone_lengths_mm"] = bone_length_stats(len_mcmc, bone_names, truth_len)
+    doc["bone_lengths_mm_laplace"] = bone_length_stats(len_lap, bone_names, truth_len)
     doc["quantities"] = {}
+    q_fit = space.quantities(np.zeros(space.ndim))
     for k, name in enumerate(QUANTITY_NAMES):
-        entry = {"mcmc": _stats(q_mcmc[:, k]), "laplace": _stats(q_lap[:, k]),
-                 "fit": float(space.quantities(np.zeros(space.ndim))[k])}
+        entry = {"mcmc": _stats(q_mcmc[:, k]), "laplace": _stats(q_lap[:, k]), "fit": float(q_fit[k])}
         if truth is not None:
             entry["truth"] = float(truth[k])
             for tag, q in (("mcmc", q_mcmc[:, k]), ("laplace", q_lap[:, k])):

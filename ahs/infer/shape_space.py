@@ -131,9 +131,6 @@ class ShapeSpace:
     def quantities(self, z: np.ndarray) -> np.ndarray:
         """(6,) derived quantities (mm): each digit's length (sum of its phalanges'), and
         the mean metacarpal length.  ``z`` may also be (n, 7): then (n, 6)."""
-        z = np.asarray(z, dtype=np.float64)
-        if z.ndim == 2:
-            return np.stack([self.quantities(zi) for zi in z])
         return quantities_from_lengths(self.bone_lengths_mm(z), self.model.template.bone_names)
 
     def log_prior(self, Z: np.ndarray) -> np.ndarray:
@@ -143,9 +140,10 @@ class ShapeSpace:
 
 
 def quantities_from_lengths(lengths_mm: np.ndarray, bone_names: tuple[str, ...] | list[str]) -> np.ndarray:
-    """Digit lengths and mean metacarpal length (mm) from bone lengths (mm), (6,)."""
+    """Digit lengths and mean metacarpal length (mm) from bone lengths (mm): (B,) -> (6,),
+    or (n, B) -> (n, 6)."""
     digit = digit_of_bone(bone_names)
     L = np.asarray(lengths_mm, dtype=np.float64)
-    d = [float(L[digit == k].sum()) for k in range(5)]
-    meta = np.array([b for b in range(1, len(L)) if digit[b] < 0])
-    return np.array(d + [float(L[meta].mean())])
+    d = [L[..., digit == k].sum(axis=-1) for k in range(5)]
+    meta = np.array([b for b in range(1, L.shape[-1]) if digit[b] < 0])
+    return np.stack(d + [L[..., meta].mean(axis=-1)], axis=-1)

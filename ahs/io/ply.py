@@ -123,7 +123,7 @@ def read_ply(path: str | Path) -> PlyMesh:
     try:
         try:
             # Triangles: plyfile reads the faces as one array (it checks every list's
-            # length); per face in Python it takes 25 ms for a 100k-triangle hand.
+            # length); face by face in Python it took about 30 ms per 3,300-triangle hand.
             ply = PlyData.read(str(path), known_list_len=_TRIANGLE_LISTS)
         except PlyElementParseError:
             ply = PlyData.read(str(path))  # not all triangles, or not binary: said below
