@@ -77,17 +77,19 @@ __all__ = ["Stage", "CorrespondenceConfig", "CorrespondenceFitter", "closest_cor
 @dataclass(frozen=True)
 class Stage:
     """One stage of the schedule: which unknown blocks move, for how many LM iterations,
-    and on how many points per frame (``points``, an evenly spread subset of each
-    frame's points; 0 = all of them)."""
+    on how many points per frame (``points``, an evenly spread subset of each
+    frame's points; 0 = all of them), and whether the model-to-data silhouette term
+    (``EnergyConfig.lambda_m2d``) is on in it (``silhouette``)."""
 
     name: str
     unknowns: tuple[str, ...]
     max_iterations: int
     points: int = 0
+    silhouette: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "unknowns": list(self.unknowns), "max_iterations": self.max_iterations,
-                "points": self.points}
+                "points": self.points, "silhouette": self.silhouette}
 
 
 #: The pose stage fits 200 points per frame: a pose has 63 unknowns per frame, and a
@@ -134,6 +136,21 @@ class CorrespondenceConfig:
         repose_iterations: after the shape stages, LM iterations of a last pose stage
             (theta, corr) over every frame with the shape fixed, when frames were set
             aside, so that their poses are fitted to the final shape.
+        pose_hypotheses: with the silhouette term on (``EnergyConfig.lambda_m2d``),
+            the first stage that moves only poses runs twice from the same start,
+            with and without the silhouette term, and each frame keeps the result
+            whose own energy (:meth:`ahs.fit.energy.Problem.frame_energies`, the
+            silhouette term on) is lower.  The silhouette pulls a finger that lies
+            outside the mask towards the nearest mask pixel, which is right for a
+            side view (it keeps the little finger from lying over the ring finger's
+            points) and wrong for a curled finger that starts outside a fist (it is
+            dragged onto the palm): measured on training subjects, the silhouette
+            in the pose stage took reference subject 105's little finger from +11.7
+            to +3.5 mm but template-simulator subject 100's posed error from 0.47 to
+            1.20 mm (one fist frame 5 mm off); without it in the pose stage, and
+            with it only in a second pose stage after the first, the little finger
+            stayed at +11.5 mm.  Each hypothesis is a local minimum of the same
+            objective, so the lower energy chooses.  Costs a second pose stage.
         stop_move_mm: a stage stops when, for ``stop_patience`` accepted LM steps in a
             row, no core vertex or rest joint moved by this much, nor the posed
             joints of the median frame (mm; 0 = off): what the user takes away
@@ -162,6 +179,7 @@ class CorrespondenceConfig:
     screen_factor: float = 0.0
     screen_max_fraction: float = 0.5
     repose_iterations: int = 15
+    pose_hypotheses: bool = True
     stop_move_mm: float = 0.1
     stop_patience: int = 2
     mu_min: float = 1e-6
@@ -197,7 +215,7 @@ class CorrespondenceConfig:
         if "stages" in kw:
             kw["stages"] = tuple(
                 s if isinstance(s, Stage) else Stage(s["name"], tuple(s["unknowns"]), int(s["max_iterations"]),
-                                                     int(s.get("points", 0)))
+                                                     int(s.get("points", 0)), bool(s.get("silhouette", True)))
                 for s in kw["stages"]
             )
         for k in ("time_budget_s", "reproject_sigmas", "max_uv_step"):
@@ -489,6 +507,41 @@ class CorrespondenceFitter:
         fi[idx], uv[idx] = res.state.face_idx, res.state.uv
         return res.state.replace(face_idx=fi, uv=uv), res
 
+    def _pose_hypotheses(self, model: Any, stage: Stage, state: en.State, pts: np.ndarray, nrm: np.ndarray,
+                         frame_of: np.ndarray, keep: np.ndarray, F: int, gaps: np.ndarray, sil: en.Silhouettes,
+                         left: float, cb: Callable, it0: int) -> tuple[en.State, Any, np.ndarray]:
+        """A pose-only stage run with and without the silhouette term from ``state``;
+        each frame keeps the poses and correspondences of the run with the lower
+        :meth:`ahs.fit.energy.Problem.frame_energies` (silhouette on)
+        (:attr:`CorrespondenceConfig.pose_hypotheses`).  Returns (state, the LM
+        result of the silhouette run with both runs' iterations, (F,) bool: frames
+        that kept the silhouette run)."""
+        cfg = self.config
+        t = time.perf_counter()
+        fresh0 = self._fresh.copy()
+        a, res_a = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left, cb, it0)
+        self._fresh[:] = fresh0
+        left_b = left - (time.perf_counter() - t)
+        # Its own stage name in the history: its energies leave the silhouette out.
+        b, res_b = self._lifted_stage(model, dataclasses.replace(stage, name=stage.name + ":no_silhouette"), state,
+                                      pts, nrm, frame_of, keep, F, gaps, None, left_b, cb, it0 + res_a.iterations)
+        idx = stage_points(frame_of, keep, stage.points)
+        prob = en.Problem(model, pts[idx], nrm[idx], frame_of[idx], F, cfg.energy, (), cfg.use_instances, gaps, sil)
+
+        def sub(s: en.State) -> en.State:
+            return s.replace(face_idx=s.face_idx[idx], uv=s.uv[idx])
+
+        ea, eb = prob.frame_energies(sub(a)), prob.frame_energies(sub(b))
+        use_a = ea <= eb
+        theta = np.where(use_a[:, None], a.theta, b.theta)
+        pa = use_a[frame_of]
+        fi = np.where(pa, a.face_idx, b.face_idx)
+        uv = np.where(pa[:, None], a.uv, b.uv)
+        tm = {k: res_a.timings.get(k, 0.0) + res_b.timings.get(k, 0.0) for k in {*res_a.timings, *res_b.timings}}
+        res = dataclasses.replace(res_a, iterations=res_a.iterations + res_b.iterations,
+                                  n_accepted=res_a.n_accepted + res_b.n_accepted, timings=tm)
+        return a.replace(theta=theta, face_idx=fi, uv=uv), res, use_a
+
     def _screen(self, model: Any, pts: np.ndarray, nrm: np.ndarray, frame_of: np.ndarray, F: int,
                 gaps: np.ndarray, state: en.State, sil: en.Silhouettes | None) -> tuple[np.ndarray, dict[str, Any]]:
         """Which frames may fit the shape (:attr:`CorrespondenceConfig.screen_factor`):
@@ -546,8 +599,12 @@ class CorrespondenceFitter:
                 self.callback(entry)
 
         sil = en.Silhouettes.from_data(data, cfg.energy.m2d_dilate_px) if cfg.energy.lambda_m2d > 0 else None
+        if sil is not None and not sil.usable.any():
+            sil = None  # no frame has a mask: the term is off, and there is nothing to choose
         active = np.ones(F, bool)
         screen: dict[str, Any] | None = None
+        hypotheses_done = False
+        pose_choice: dict[str, Any] | None = None
         for stage in cfg.stages:
             ts = time.perf_counter()
             left = cfg.time_budget_s - (time.perf_counter() - t0)
@@ -560,14 +617,23 @@ class CorrespondenceFitter:
                     active, screen = self._screen(model, pts, nrm, frame_of, F, gaps, state, sil)
                     screen["stems"] = [data.stems[f] for f in np.flatnonzero(~active)]
                 keep = active if shape_stage else np.ones(F, bool)
-                state, res = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left,
-                                                cb, it_total)
+                s_sil = sil if stage.silhouette else None
+                if (cfg.pose_hypotheses and s_sil is not None and not shape_stage and not hypotheses_done):
+                    hypotheses_done = True
+                    state, res, choice = self._pose_hypotheses(model, stage, state, pts, nrm, frame_of, keep, F,
+                                                               gaps, s_sil, left, cb, it_total)
+                    pose_choice = {"stage": stage.name, "silhouette_frames": [data.stems[f] for f in
+                                                                              np.flatnonzero(choice)]}
+                else:
+                    state, res = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps,
+                                                    s_sil, left, cb, it_total)
                 it_total += res.iterations
                 reasons[stage.name] = res.reason
                 _add_lm_timings(timings, stage.name, res)
             else:
                 unknowns = tuple(u for u in stage.unknowns if u != "corr")
-                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, unknowns, cfg.use_instances, gaps, sil)
+                prob = en.Problem(model, pts, nrm, frame_of, F, cfg.energy, unknowns, cfg.use_instances, gaps,
+                                  sil if stage.silhouette else None)
                 done = 0
                 reason = "max_iterations"
                 while done < stage.max_iterations:
@@ -628,6 +694,7 @@ class CorrespondenceFitter:
                 "n_points": int(len(pts)),
                 "n_reprojected": int(self._n_reprojected),
                 "screened": screen,
+                "pose_hypotheses": pose_choice,
                 "face_idx": state.face_idx.tolist(),
                 "uv": state.uv.tolist(),
             },

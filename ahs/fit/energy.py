@@ -183,23 +183,24 @@ class EnergyConfig:
         lambda_m2d: weight of the model-to-data silhouette term (not in the supplement;
             Tkach et al. 2016's E_m2d in 2D): per frame, ``lambda_m2d`` times the mean
             squared pixel distance of the model's surface samples that project outside
-            the observed hand mask to that mask.  0: off (the paper's energy), the
-            default.  Measured at 10 (15 frames, 500 points, ``both``): on five
-            reference-simulator training subjects (101-105, motion 7, 0.7 m)
-            mean rest model 0.88 -> 0.75 mm, bone MAE 1.82 -> 1.51 mm, posed surfaces
-            1.75 -> 1.48 mm and the little finger +6.3 -> +2.8 mm (in the side views
-            ring-finger points had been explained by a stretched little finger: 37-56
-            per frame in four frames of subject 105, whose little finger came out
-            +11.3 mm); but on three template-simulator training subjects it mis-posed
-            frames (posed 0.46 -> 1.20, 1.03 -> 1.35, 0.57 -> 1.28 mm; one frame 5 mm
-            off), the quadratic pull towards the nearest mask pixel being wrong for a
-            finger that is far outside.  100 was no better than 10.  With a Cauchy
-            kernel of 5 px on the pixel distance (``m2d_sigma_px``) the reference gain
-            mostly stays (rest 0.92 / 0.59 / 0.61 mm on subjects 101 / 103 / 105
-            against 0.93 / 0.78 / 0.98 without the term) and the template-simulator
-            poses suffer less (posed 1.00 / 1.13 / 0.77 mm against 0.46 / 1.03 / 0.57
-            without the term), but one of them still grows its little finger by 6.4
-            mm, so neither is the default yet.
+            the observed hand mask to that mask.  10, a measured addition to the
+            paper's energy (0 turns it off).  Without it nothing stops a finger from
+            lying where the depth shows none: in the reference simulator's side views
+            37-56 ring-finger points per frame had the little finger as their
+            correspondence, and subject 105's little finger came out +11.3 mm long.
+            Measured at 10 (15 frames, 500 points, ``both``) with the pose stage run
+            with and without the term (``CorrespondenceConfig.pose_hypotheses``), on
+            the training subjects, against the term off: reference simulator
+            (100-105, motion 7, 0.7 m) rest model 0.62 / 0.93 / 0.94 / 0.78 / 0.77 /
+            0.98 -> 0.76 / 0.90 / 0.93 / 0.60 / 0.70 / 0.58 mm (mean 0.83 -> 0.75),
+            bone MAE 1.71 -> 1.55 mm, posed surfaces 1.73 -> 1.47 mm, little finger
+            +11.3 -> +4.5 mm on 105; template simulator (100, 104, t104) rest 0.47 /
+            0.47 / 0.45 -> 0.45 / 0.46 / 0.45 mm, posed 0.46 / 1.03 / 0.57 -> 0.43 /
+            1.17 / 0.68 mm.  With the term in the pose stage
+            alone (no second hypothesis) the template-simulator poses suffered
+            (posed 0.46 -> 1.20 mm on subject 100, a fist frame 5 mm off); 100 was no
+            better than 10; a Cauchy kernel of 5 px on the pixel distance
+            (``m2d_sigma_px``) kept less of the reference gain.
         m2d_dilate_px: the mask is dilated by this many pixels first (segmentation
             and the model's silhouette disagree by a pixel or two at best).
         m2d_sigma_px: width (pixels) of a Cauchy kernel on each sample's pixel
@@ -207,6 +208,15 @@ class EnergyConfig:
             instead of ``d^2`` (the same for ``d << sigma``), so that a finger far
             outside the mask, whose nearest mask pixel says nothing about where it
             belongs, pulls no harder than one a few pixels out.  0: no kernel.
+        m2d_occupied_m: a sample outside the mask is left alone where the sensor saw
+            a surface at its pixel less than this far behind it (metres), or in front
+            of it: that pixel is not free space but something that is not the hand
+            (the forearm beyond the segmenter's wrist cut, a sleeve, an occluder), so
+            it says nothing against the model being there.  Only pixels with no
+            measurement or with a surface further back count against it.  On six
+            training sequences the true hand has 1.2-4.6 % of its pixels outside the
+            dilated mask, mostly the band of wrist below the segmenter's cut; with
+            this rule (0.02 m) 0.1-0.2 %.  0: the mask alone.
         lambda_global_scale: weight of ``(kappa_0 - 1)^2``, the global scale's pull to
             the template's size; None = lambda_scale (the supplement has one weight for
             every entry of kappa).  Measured on the training subjects: 100 for the
@@ -226,9 +236,10 @@ class EnergyConfig:
     lambda_prior: float = 1.0
     lambda_limits: float | None = 10.0
     lambda_core_l2: float | None = None
-    lambda_m2d: float = 0.0
+    lambda_m2d: float = 10.0
     m2d_dilate_px: int = 2
     m2d_sigma_px: float = 0.0
+    m2d_occupied_m: float = 0.02
     lambda_global_scale: float | None = None
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
@@ -241,6 +252,8 @@ class EnergyConfig:
             raise ValueError("sigma_x and length_unit must be positive")
         if not self.m2d_sigma_px >= 0:
             raise ValueError(f"m2d_sigma_px must be >= 0, got {self.m2d_sigma_px}")
+        if not self.m2d_occupied_m >= 0:
+            raise ValueError(f"m2d_occupied_m must be >= 0, got {self.m2d_occupied_m}")
         for f in dataclasses.fields(self):
             if f.name.startswith("lambda_"):
                 v = getattr(self, f.name)
@@ -484,6 +497,8 @@ class Silhouettes:
         nearest: (F, H, W, 2) int16 (row, column) of the nearest inside pixel
             (``scipy.ndimage.distance_transform_edt`` indices).
         usable: (F,) bool, frames with a non-empty mask.
+        depth: (F, H, W) float32 observed z-depth (metres, 0 = none), for
+            ``m2d_occupied_m``; None: the masks alone.
     """
 
     fx: float
@@ -493,6 +508,7 @@ class Silhouettes:
     inside: np.ndarray
     nearest: np.ndarray
     usable: np.ndarray
+    depth: np.ndarray | None = None
 
     @staticmethod
     def from_data(data: Any, dilate_px: int = 2) -> "Silhouettes":
@@ -510,7 +526,11 @@ class Silhouettes:
             if usable[f]:
                 idx = ndimage.distance_transform_edt(~m, return_distances=False, return_indices=True)
                 nearest[f] = np.moveaxis(idx, 0, -1)
-        return Silhouettes(float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), masks, nearest, usable)
+        depth = None
+        if all(getattr(fr, "depth", None) is not None for fr in data.frames):
+            depth = np.stack([np.asarray(fr.depth, dtype=np.float32) for fr in data.frames])
+        return Silhouettes(float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), masks, nearest,
+                           usable, depth)
 
 
 # --------------------------------------------------------------------------- #
@@ -958,7 +978,9 @@ class Problem:
         the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
         centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
         number of samples; so the frame's energy is lambda_m2d times the mean squared
-        pixel distance of its samples outside the silhouette.  With ``m2d_sigma_px``
+        pixel distance of its samples outside the silhouette.  Samples over an observed
+        surface no more than ``m2d_occupied_m`` behind them are not outside (the
+        pixel is not free space).  With ``m2d_sigma_px``
         the residual is ``sigma g(s) e`` (``s = |e|^2``, :func:`robust_kernel`, Cauchy),
         with the exact Jacobian ``sigma (g I + 2 g'(s) e e^T) de``, as the data term."""
         em, sil, cfg = self.em, self.silhouettes, self.cfg
@@ -976,6 +998,9 @@ class Problem:
         ci = np.clip(np.floor(u).astype(np.int64), 0, W - 1)
         ri = np.clip(np.floor(v).astype(np.int64), 0, H - 1)
         out = ok & ~sil.inside[f, ri, ci]
+        if sil.depth is not None and cfg.m2d_occupied_m > 0:
+            zo = sil.depth[f, ri, ci]
+            out &= ~((zo > 0) & (zo < z + cfg.m2d_occupied_m))
         if not out.any():
             return
         k = np.flatnonzero(out)
@@ -1102,6 +1127,28 @@ class Problem:
             fi, uv = loop.walk(self.em.patches, state.face_idx, state.uv, part("corr").reshape(self.N, 2))
             kw["face_idx"], kw["uv"] = fi, uv
         return state.replace(**kw)
+
+    def frame_energies(self, state: State) -> np.ndarray:
+        """(F,) each frame's own share of the energy: its points' data and normal
+        terms, its silhouette term and its pose prior and limits (the motion term,
+        which couples neighbouring frames, and the shape terms are left out).  With the
+        shape fixed, two sets of poses compare frame by frame on these."""
+        ev = self.evaluate(state, False)
+        r, tr = ev["r"], ev["term_rows"]
+        e = np.zeros(self.F)
+        for t, width in (("data", 3), ("normals", 3)):
+            rt = r[tr[t]]
+            if len(rt):
+                e += np.bincount(self.point_frame, (rt.reshape(-1, width) ** 2).sum(axis=1), minlength=self.F)
+        rm = r[tr["m2d"]]
+        if len(rm):
+            e += (rm.reshape(self.F, -1) ** 2).sum(axis=1)
+        sp_p, sp_l = np.sqrt(self.cfg.lambda_prior), np.sqrt(self.cfg.limits_weight)
+        for f in range(self.F):
+            for w_, fn in ((sp_p, prior_residuals), (sp_l, limit_residuals)):
+                rp, _ = fn(self.em.limits, state.theta[f])
+                e[f] += w_ * w_ * float(rp @ rp)
+        return e
 
     def surface_points(self, state: State) -> np.ndarray:
         """(N, 3) model points S(u_n; X_f) at the current correspondences, metres."""

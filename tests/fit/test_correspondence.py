@@ -234,3 +234,72 @@ def test_lifted_beats_icp(hand, seed, _icp_results):
 @pytest.fixture(scope="module")
 def _icp_results():
     return {}
+
+
+def _masks_from_truth(hand, syn, intr, keep_fraction):
+    """Each frame's hand mask from dense truth surface samples; frame f keeps only the
+    samples with image column below the ``keep_fraction[f]`` quantile (a cropped mask
+    makes the silhouette term matter)."""
+    from scipy import ndimage
+
+    out = []
+    rng = np.random.default_rng(0)
+    for f, fr in enumerate(syn.data.frames):
+        X = kin.pose_vertices(hand.skeleton, hand.template.weights, syn.truth.core, syn.truth.theta[f],
+                              syn.truth.kappa).points
+        fi = rng.integers(0, hand.patches.n_faces, 20000)
+        uv = rng.dirichlet([1.0, 1.0, 1.0], 20000)[:, 1:]
+        p = loop.evaluate(hand.patches, fi, uv, X).positions
+        u = intr.fx * p[:, 0] / p[:, 2] + intr.cx
+        v = intr.fy * p[:, 1] / p[:, 2] + intr.cy
+        ok = u < np.quantile(u, keep_fraction[f])
+        m = np.zeros((intr.height, intr.width), bool)
+        m[np.clip(v[ok].astype(int), 0, intr.height - 1), np.clip(u[ok].astype(int), 0, intr.width - 1)] = True
+        out.append(ndimage.binary_closing(m, iterations=2))
+    return out
+
+
+def test_pose_hypotheses_keep_each_frames_lower_energy_run(hand, monkeypatch):
+    """With the silhouette term on, the pose stage runs with and without it; every
+    frame ends with the poses of the run whose own energy (silhouette on) is lower."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    syn = make_problem(hand, rng, n_frames=2, n_points=150, rot_deg=10.0, trans_m=0.01)
+    intr = syn.data.intrinsics
+    masks = _masks_from_truth(hand, syn, intr, [1.0, 0.6])
+    data = replace(syn.data, frames=tuple(replace(fr, mask=m, depth=np.zeros(m.shape))
+                                          for fr, m in zip(syn.data.frames, masks)))
+    runs = []
+    orig = CorrespondenceFitter._lifted_stage
+
+    def spy(self, model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, *rest):
+        st, res = orig(self, model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, *rest)
+        runs.append((stage.name, sil, st))
+        return st, res
+
+    monkeypatch.setattr(CorrespondenceFitter, "_lifted_stage", spy)
+    ecfg = en.EnergyConfig(lambda_m2d=5.0)
+    cfg = CorrespondenceConfig(energy=ecfg, stages=(Stage("pose", ("theta", "corr"), 4),))
+    out = CorrespondenceFitter(cfg).fit(hand, data, syn.init)
+    assert [r[0] for r in runs] == ["pose", "pose:no_silhouette"]
+    for name in ("pose", "pose:no_silhouette"):  # each run's own history descends
+        E = [h["energy"] for h in out.history if h["stage"] == name]
+        assert len(E) >= 2 and all(b <= a + 1e-9 for a, b in zip(E, E[1:]))
+    (_, sil, with_sil), (_, none, without) = runs
+    assert sil is not None and none is None
+    pts = np.concatenate([fr.points for fr in data.frames])
+    frame_of = np.repeat([0, 1], 150)
+    prob = en.Problem(hand, pts, np.concatenate([fr.normals for fr in data.frames]), frame_of, 2, ecfg, (), True,
+                      np.ones(1), sil)
+    ea, eb = prob.frame_energies(with_sil), prob.frame_energies(without)
+    assert not np.allclose(with_sil.theta, without.theta)
+    for f in range(2):
+        want = with_sil.theta[f] if ea[f] <= eb[f] else without.theta[f]
+        np.testing.assert_array_equal(out.params.theta[f], want)
+    kept = out.extra["pose_hypotheses"]["silhouette_frames"]
+    assert kept == [fr.stem for f, fr in enumerate(data.frames) if ea[f] <= eb[f]]
+    # Off: one run, with the silhouette.
+    runs.clear()
+    CorrespondenceFitter(replace(cfg, pose_hypotheses=False)).fit(hand, data, syn.init)
+    assert len(runs) == 1 and runs[0][1] is not None

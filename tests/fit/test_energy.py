@@ -370,6 +370,58 @@ def test_m2d_is_zero_inside_the_silhouette_and_the_mean_squared_pixel_distance_o
     assert want < 2.0 * np.mean(np.where(inside, 0.0, d2))
     with pytest.raises(ValueError):
         en.EnergyConfig(m2d_sigma_px=-1.0)
-    # Off by default: the paper's energy.
-    assert en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, en.EnergyConfig(), en.BLOCKS, True,
-                      silhouettes=one).evaluate(st, False)["terms"]["m2d"] == 0.0
+    # Off at weight 0 (the paper's energy); on by default.
+    assert en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, en.EnergyConfig(lambda_m2d=0.0),
+                      en.BLOCKS, True, silhouettes=one).evaluate(st, False)["terms"]["m2d"] == 0.0
+    assert en.EnergyConfig().lambda_m2d == 10.0
+
+
+def test_m2d_leaves_samples_over_an_observed_surface_at_or_in_front_of_them_alone(hand, rng):
+    """A pixel where the sensor saw something (the forearm past the wrist cut, an
+    occluder) less than ``m2d_occupied_m`` behind the model is not free space: samples
+    there cost nothing.  A surface further back (the body behind the hand) or no
+    measurement at all leaves the sample's full cost."""
+    import dataclasses
+
+    prob0, st = small_problem(hand, rng, F=1)
+    one = _silhouettes(1)
+    X = kin.pose_vertices(hand.skeleton, hand.template.weights, st.inst[0], st.theta[0], st.kappa).points
+
+    def m2d(depth, occupied_m=0.02):
+        sil = dataclasses.replace(one, depth=None if depth is None else depth[None].astype(np.float32))
+        cfg = en.EnergyConfig(lambda_m2d=2.0, m2d_occupied_m=occupied_m)
+        p = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 1, cfg, en.BLOCKS, True, silhouettes=sil)
+        return p.evaluate(st, False)["terms"]["m2d"]
+
+    em = en.EnergyModel.from_hand(hand)
+    zmin = np.einsum("nk,nkd->nd", em.m2d_w, X[em.m2d_cols])[:, 2].min()
+    zmax = np.einsum("nk,nkd->nd", em.m2d_w, X[em.m2d_cols])[:, 2].max()
+    base = m2d(None)
+    assert base > 0
+    assert m2d(np.zeros((120, 160))) == base                      # no measurement: free
+    assert m2d(np.full((120, 160), zmax + 0.5)) == base           # far behind: free
+    assert m2d(np.full((120, 160), zmin - 0.01)) == 0.0           # in front: occluded
+    tol = zmax - zmin + 0.02
+    assert m2d(np.full((120, 160), zmax + 0.01), tol) == 0.0      # just behind: occupied
+    assert 0 < m2d(np.full((120, 160), zmax + 0.01)) < base       # the nearest samples only
+    assert m2d(np.full((120, 160), zmin - 0.01), occupied_m=0.0) == base  # rule off
+    with pytest.raises(ValueError):
+        en.EnergyConfig(m2d_occupied_m=-0.1)
+
+
+def test_frame_energies_split_the_per_frame_terms_by_frame(hand, rng):
+    """Summed over frames they are the data, normal, silhouette and prior terms; each
+    frame's share depends on that frame's pose alone."""
+    prob0, st = small_problem(hand, rng, F=3)
+    cfg = en.EnergyConfig(lambda_m2d=5.0)
+    prob = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, 3, cfg, en.BLOCKS, True,
+                      frame_gaps=prob0.frame_gaps, silhouettes=_silhouettes(3))
+    e = prob.frame_energies(st)
+    t = prob.evaluate(st, False)["terms"]
+    assert t["m2d"] > 0 and t["prior"] > 0
+    assert e.sum() == pytest.approx(t["data"] + t["normals"] + t["m2d"] + t["prior"], rel=1e-12)
+    theta = st.theta.copy()
+    theta[1, 6:] += 0.2
+    e2 = prob.frame_energies(st.replace(theta=theta))
+    assert e2[0] == pytest.approx(e[0], rel=1e-12) and e2[2] == pytest.approx(e[2], rel=1e-12)
+    assert e2[1] != pytest.approx(e[1], rel=1e-6)
