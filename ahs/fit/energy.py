@@ -666,6 +666,7 @@ class Problem:
             raise ValueError(f"{len(silhouettes.inside)} silhouettes for {self.F} frames")
         self.silhouettes = silhouettes if config.lambda_m2d > 0 else None
         self._column_map: sp.csr_matrix | None = None  # built on first use (column_map)
+        self._shape_cache: tuple | None = None  # (core, kappa, inst, residuals, rotations), see _shape_terms
 
     # -- columns ------------------------------------------------------------ #
 
@@ -696,7 +697,7 @@ class Problem:
             the rows of J in which each point's correspondence appears.
         """
         cfg, em, L = self.cfg, self.em, self.cfg.length_unit
-        M, N = self.M, self.N
+        N = self.N
         rs: dict[str, np.ndarray] = {}
         coos: dict[str, _Coo] = {t: _Coo() for t in TERMS}
         basis = surface_basis(em, state.face_idx, state.uv, second=cfg.lambda_norm > 0)
@@ -782,82 +783,7 @@ class Problem:
         if m2d_rows:
             coos["m2d"].add(np.concatenate(m2d_rows), np.concatenate(m2d_cols), np.concatenate(m2d_vals))
 
-        # Core ARAP against the retargeted template.
-        T = kin.retarget(em.skeleton, em.weights, em.template, state.kappa, jacobian=True)
-        sp_ = em.spokes
-        sc = np.sqrt(cfg.lambda_core) * L
-        Rc = None if rotations is None else rotations.get("core")
-        r_core, Rc = arap.arap_residuals(sp_, state.core, T.points, Rc)
-        rot_out["core"] = Rc
-        rs["core"] = sc * r_core.ravel()
-        if jacobian:
-            JXc, JYc = arap.arap_jacobians(sp_, Rc)
-            self._add_sparse(coos["core"], sc * JXc, "core")
-            kc = self._col("kappa", np.arange(self.S))
-            if kc is not None:
-                dT = T.d_kappa[sp_.i] - T.d_kappa[sp_.j]  # (E, 3, S)
-                Jk = -sc * np.einsum("eab,ebs->eas", Rc[sp_.i], dT)
-                coos["core"].add((3 * np.arange(sp_.n)[:, None] + e3)[:, :, None], kc[None, None, :], Jk)
-
-        # Instance ARAP, per frame.
-        si = np.sqrt(cfg.lambda_inst) * L
-        r_inst = []
-        if self.use_instances:
-            Ri_all = np.zeros((self.F, M, 3, 3))
-            for f in range(self.F):
-                Rf = None if rotations is None or "inst" not in rotations else rotations["inst"][f]
-                r, Rf = arap.arap_residuals(sp_, state.inst[f], state.core, Rf)
-                Ri_all[f] = Rf
-                off = 3 * sp_.n * f
-                r_inst.append(si * r.ravel())
-                if jacobian:
-                    JX_, JY_ = arap.arap_jacobians(sp_, Rf)
-                    self._add_sparse(coos["instance"], si * JX_, "inst", f, row_offset=off)
-                    self._add_sparse(coos["instance"], si * JY_, "core", row_offset=off)
-            rot_out["inst"] = Ri_all
-        rs["instance"] = np.concatenate(r_inst) if r_inst else np.zeros(0)
-
-        # Skeleton.
-        ss = np.sqrt(cfg.lambda_skeleton) * L
-        A = em.regressor.A
-        Jpts, dJ = rest_joints(em.skeleton, state.kappa, em.regressor.leaves, jacobian=True)
-        rs["skeleton"] = ss * (Jpts - A @ state.core).ravel()
-        if jacobian:
-            nj = len(Jpts)
-            kc = self._col("kappa", np.arange(self.S))
-            if kc is not None:
-                coos["skeleton"].add((3 * np.arange(nj)[:, None] + e3)[:, :, None], kc[None, None, :], ss * dJ)
-            cc = self._col("core", np.arange(3 * M))
-            if cc is not None:
-                Ak = sp.kron(A, sp.identity(3), format="coo")
-                coos["skeleton"].add(Ak.row, cc[Ak.col], -ss * Ak.data)
-
-        # L2: instance offsets and core deviation.
-        sl2 = np.sqrt(cfg.lambda_l2) * L
-        parts = []
-        row = 0
-        eye3M = np.arange(3 * M)
-        if self.use_instances:
-            for f in range(self.F):
-                parts.append(sl2 * (state.inst[f] - state.core).ravel())
-                if jacobian:
-                    c1 = self._col("inst", eye3M, f)
-                    c2 = self._col("core", eye3M)
-                    if c1 is not None:
-                        coos["l2"].add(row + eye3M, c1, sl2)
-                    if c2 is not None:
-                        coos["l2"].add(row + eye3M, c2, -sl2)
-                row += 3 * M
-        slc = np.sqrt(cfg.core_l2_weight) * L
-        parts.append(slc * (state.core - T.points).ravel())
-        if jacobian:
-            c2 = self._col("core", eye3M)
-            if c2 is not None:
-                coos["l2"].add(row + eye3M, c2, slc)
-            kc = self._col("kappa", np.arange(self.S))
-            if kc is not None:
-                coos["l2"].add((row + eye3M)[:, None], kc[None, :], -slc * T.d_kappa.reshape(3 * M, self.S))
-        rs["l2"] = np.concatenate(parts)
+        self._shape_terms(state, jacobian, rotations, rs, coos, rot_out)
 
         # Pose prior and limits.
         sp_p, sp_l = np.sqrt(cfg.lambda_prior), np.sqrt(cfg.limits_weight)
@@ -1127,6 +1053,104 @@ class Problem:
             fi, uv = loop.walk(self.em.patches, state.face_idx, state.uv, part("corr").reshape(self.N, 2))
             kw["face_idx"], kw["uv"] = fi, uv
         return state.replace(**kw)
+
+    def _shape_terms(self, state: State, jacobian: bool, rotations: dict[str, Any] | None,
+                     rs: dict[str, np.ndarray], coos: dict[str, "_Coo"], rot_out: dict[str, Any]) -> None:
+        """The terms that depend on the shape alone (core, instance, skeleton, L2):
+        their residuals into ``rs``, Jacobian entries into ``coos``, ARAP rotations into
+        ``rot_out``.  A problem in which no shape block moves (a pose stage) computes
+        them once: they are constant there, and their ARAP rotations (an SVD per
+        vertex and mesh) were a tenth of a pose stage's time."""
+        fixed = not ({"core", "inst", "kappa"} & set(self.layout.offsets)) and rotations is None
+        c = self._shape_cache
+        if fixed and c is not None and np.array_equal(c[0], state.core) and np.array_equal(c[1], state.kappa) \
+                and (c[2] is None if state.inst is None else (c[2] is not None and np.array_equal(c[2], state.inst))):
+            rs.update(c[3])  # read only: the stacked residual vector is a new array
+            rot_out.update(c[4])
+            return
+        cfg, em, L = self.cfg, self.em, self.cfg.length_unit
+        M = self.M
+        e3 = np.arange(3)
+        # Core ARAP against the retargeted template.
+        T = kin.retarget(em.skeleton, em.weights, em.template, state.kappa, jacobian=True)
+        sp_ = em.spokes
+        sc = np.sqrt(cfg.lambda_core) * L
+        Rc = None if rotations is None else rotations.get("core")
+        r_core, Rc = arap.arap_residuals(sp_, state.core, T.points, Rc)
+        rot_out["core"] = Rc
+        rs["core"] = sc * r_core.ravel()
+        if jacobian:
+            JXc, JYc = arap.arap_jacobians(sp_, Rc)
+            self._add_sparse(coos["core"], sc * JXc, "core")
+            kc = self._col("kappa", np.arange(self.S))
+            if kc is not None:
+                dT = T.d_kappa[sp_.i] - T.d_kappa[sp_.j]  # (E, 3, S)
+                Jk = -sc * np.einsum("eab,ebs->eas", Rc[sp_.i], dT)
+                coos["core"].add((3 * np.arange(sp_.n)[:, None] + e3)[:, :, None], kc[None, None, :], Jk)
+
+        # Instance ARAP, per frame.
+        si = np.sqrt(cfg.lambda_inst) * L
+        r_inst = []
+        if self.use_instances:
+            Ri_all = np.zeros((self.F, M, 3, 3))
+            for f in range(self.F):
+                Rf = None if rotations is None or "inst" not in rotations else rotations["inst"][f]
+                r, Rf = arap.arap_residuals(sp_, state.inst[f], state.core, Rf)
+                Ri_all[f] = Rf
+                off = 3 * sp_.n * f
+                r_inst.append(si * r.ravel())
+                if jacobian:
+                    JX_, JY_ = arap.arap_jacobians(sp_, Rf)
+                    self._add_sparse(coos["instance"], si * JX_, "inst", f, row_offset=off)
+                    self._add_sparse(coos["instance"], si * JY_, "core", row_offset=off)
+            rot_out["inst"] = Ri_all
+        rs["instance"] = np.concatenate(r_inst) if r_inst else np.zeros(0)
+
+        # Skeleton.
+        ss = np.sqrt(cfg.lambda_skeleton) * L
+        A = em.regressor.A
+        Jpts, dJ = rest_joints(em.skeleton, state.kappa, em.regressor.leaves, jacobian=True)
+        rs["skeleton"] = ss * (Jpts - A @ state.core).ravel()
+        if jacobian:
+            nj = len(Jpts)
+            kc = self._col("kappa", np.arange(self.S))
+            if kc is not None:
+                coos["skeleton"].add((3 * np.arange(nj)[:, None] + e3)[:, :, None], kc[None, None, :], ss * dJ)
+            cc = self._col("core", np.arange(3 * M))
+            if cc is not None:
+                Ak = sp.kron(A, sp.identity(3), format="coo")
+                coos["skeleton"].add(Ak.row, cc[Ak.col], -ss * Ak.data)
+
+        # L2: instance offsets and core deviation.
+        sl2 = np.sqrt(cfg.lambda_l2) * L
+        parts = []
+        row = 0
+        eye3M = np.arange(3 * M)
+        if self.use_instances:
+            for f in range(self.F):
+                parts.append(sl2 * (state.inst[f] - state.core).ravel())
+                if jacobian:
+                    c1 = self._col("inst", eye3M, f)
+                    c2 = self._col("core", eye3M)
+                    if c1 is not None:
+                        coos["l2"].add(row + eye3M, c1, sl2)
+                    if c2 is not None:
+                        coos["l2"].add(row + eye3M, c2, -sl2)
+                row += 3 * M
+        slc = np.sqrt(cfg.core_l2_weight) * L
+        parts.append(slc * (state.core - T.points).ravel())
+        if jacobian:
+            c2 = self._col("core", eye3M)
+            if c2 is not None:
+                coos["l2"].add(row + eye3M, c2, slc)
+            kc = self._col("kappa", np.arange(self.S))
+            if kc is not None:
+                coos["l2"].add((row + eye3M)[:, None], kc[None, :], -slc * T.d_kappa.reshape(3 * M, self.S))
+        rs["l2"] = np.concatenate(parts)
+        if fixed:
+            self._shape_cache = (state.core.copy(), state.kappa.copy(),
+                                 None if state.inst is None else state.inst.copy(),
+                                 {k: rs[k] for k in ("core", "instance", "skeleton", "l2")}, dict(rot_out))
 
     def frame_energies(self, state: State) -> np.ndarray:
         """(F,) each frame's own share of the energy: its points' data and normal

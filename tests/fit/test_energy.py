@@ -425,3 +425,25 @@ def test_frame_energies_split_the_per_frame_terms_by_frame(hand, rng):
     e2 = prob.frame_energies(st.replace(theta=theta))
     assert e2[0] == pytest.approx(e[0], rel=1e-12) and e2[2] == pytest.approx(e[2], rel=1e-12)
     assert e2[1] != pytest.approx(e[1], rel=1e-6)
+
+
+def test_a_pose_only_problem_reuses_its_shape_terms_exactly(hand, rng):
+    """With no shape block among the unknowns the shape terms are computed once and
+    reused; residuals and Jacobians equal those of a fresh problem, and a state with
+    another core is recomputed."""
+    prob0, st = small_problem(hand, rng)
+    args = (hand, prob0.points, prob0.normals, prob0.point_frame, prob0.F, prob0.cfg, ("theta", "corr"), True,
+            prob0.frame_gaps)
+    cached = en.Problem(*args)
+    for k in range(3):
+        theta = st.theta + 0.01 * k * rng.standard_normal(st.theta.shape)
+        core = st.core if k < 2 else st.core + 1e-3
+        s = st.replace(theta=theta, core=core)
+        a, b = cached.evaluate(s, True), en.Problem(*args).evaluate(s, True)
+        np.testing.assert_array_equal(a["r"], b["r"])
+        assert (a["J"] != b["J"]).nnz == 0
+        assert a["terms"] == b["terms"]
+    assert cached._shape_cache is not None
+    moving = en.Problem(*args[:6], en.BLOCKS, *args[7:])
+    moving.evaluate(st, True)
+    assert moving._shape_cache is None  # a problem that moves the shape never caches
