@@ -58,6 +58,12 @@ data       e_n = L (x_n - S(u_n; X_f)),  X_f = P(V_f; theta_f, kappa).  Robust k
 normals    sqrt(lambda_norm) (n_n - N(u_n; X_f)), N the unit normal ``S_u x S_v / |.|``;
            dN/du through the second derivatives S_uu, S_uv, S_vv, dN/dX through the
            basis derivatives.
+m2d        sqrt(lambda_m2d / S) (pi(x_s) - q_s) for the S surface samples x_s (a face
+           centre each, wrist faces left out) that project outside the observed mask,
+           q_s the nearest mask pixel (pixels); not in the supplement (Tkach et al.
+           2016's model-to-data term in 2D), lambda_m2d = 10 measured on the training
+           subjects (:class:`EnergyConfig`).  The pose stage runs with and without it
+           (``CorrespondenceConfig.pose_hypotheses``).
 core       sqrt(lambda_core) L ARAP(V_c, T(kappa)) (:mod:`ahs.fit.arap`), with the
            reference T(kappa) = the template *retargeted* to kappa
            (:func:`ahs.model.kinematics.retarget`): the core is at the user's bone
