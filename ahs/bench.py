@@ -391,6 +391,8 @@ def fit_row(frames: int, wall_s: float, doc: dict[str, Any], write_s: float | No
     iterations: dict[str, int] = {}
     for entry in doc.get("history") or []:
         name = str(entry.get("stage", "?")) if isinstance(entry, dict) else "?"
+        # "pose:no_silhouette" is a second run of stage "pose", timed within it.
+        name = name.split(":", 1)[0]
         iterations[name] = iterations.get(name, 0) + 1
     corr_names = [k[len("stage_"):] for k in order if _is_stage_total(k)]
     corr_names += [n for n in iterations if n != "render" and n not in corr_names]

@@ -46,7 +46,9 @@ def test_bench_fit_reports_wall_stages_iterations_and_accuracy(tmp_path, capsys)
         assert run["write_s"] > 0 and run["gt_evaluation_s"] > 0
         assert run["other_s"] >= 0  # the stages, writing and evaluation are disjoint parts of the wall time
         # Iterations: the history's entries by stage; time per iteration from the stage's total.
-        counts = Counter(h["stage"] for h in doc["history"])
+        # A stage's second run ("pose:no_silhouette", the pose hypotheses) counts as its own.
+        assert "pose:no_silhouette" in {h["stage"] for h in doc["history"]}
+        counts = Counter(h["stage"].split(":", 1)[0] for h in doc["history"])
         assert run["iterations"] == dict(counts) and set(counts) == {"pose", "shape"}
         assert sum(run["iterations"].values()) == len(doc["history"])
         for stage, k in counts.items():
