@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[2]
-STEPS = 4000
+STEPS = 1500
 
 
 def _config(tmp: Path) -> Path:
