@@ -1170,14 +1170,11 @@ class Problem:
             rt = r[tr[t]]
             if len(rt):
                 e += np.bincount(self.point_frame, (rt.reshape(-1, width) ** 2).sum(axis=1), minlength=self.F)
-        rm = r[tr["m2d"]]
-        if len(rm):
-            e += (rm.reshape(self.F, -1) ** 2).sum(axis=1)
-        sp_p, sp_l = np.sqrt(self.cfg.lambda_prior), np.sqrt(self.cfg.limits_weight)
-        for f in range(self.F):
-            for w_, fn in ((sp_p, prior_residuals), (sp_l, limit_residuals)):
-                rp, _ = fn(self.em.limits, state.theta[f])
-                e[f] += w_ * w_ * float(rp @ rp)
+        # The silhouette and the prior rows are stacked frame by frame, the same number each.
+        for t in ("m2d", "prior"):
+            rt = r[tr[t]]
+            if len(rt):
+                e += (rt.reshape(self.F, -1) ** 2).sum(axis=1)
         return e
 
     def surface_points(self, state: State) -> np.ndarray:

@@ -35,8 +35,8 @@ bounds small test runs.
 from __future__ import annotations
 
 import json
-import os
 import math
+import os
 import sys
 import time
 import warnings
