@@ -209,7 +209,8 @@ def _beyond(frame: HandFrame | None, X: np.ndarray, margin_mm: float) -> np.ndar
 
 
 def align_rest(model: Mesh, frame: HandFrame | None, true: Mesh, scale: bool = False, iterations: int = 60,
-               margin_mm: float = WRIST_MARGIN_MM) -> tuple[float, np.ndarray, np.ndarray]:
+               margin_mm: float = WRIST_MARGIN_MM, max_points: int | None = 5000
+               ) -> tuple[float, np.ndarray, np.ndarray]:
     """Rigid (or, with ``scale``, similarity) alignment ``x -> s R x + t`` of a rest-pose
     model onto the true rest surface, by symmetric ICP with the wrist region left out.
 
@@ -219,7 +220,12 @@ def align_rest(model: Mesh, frame: HandFrame | None, true: Mesh, scale: bool = F
     beyond the (mapped) cut with their closest points on the mapped model, and solves
     for the transform in closed form (:func:`similarity_align`); it stops when the
     transform stops moving (1e-9).  Surfaces of one topology start from the transform
-    of their corresponding vertices.
+    of their corresponding vertices.  Each side's pairs are every k-th vertex, at most
+    ``max_points`` of them (None: all): the transform is fixed by a few thousand pairs,
+    and the errors are then measured on every vertex (:func:`rest_errors`).  Measured
+    on a template-simulator fit (6950 vertices a side; with each tree built once): 1.7
+    s against 3.5 s with every vertex, the symmetric error within 0.001 mm (0.004 mm
+    with 3000 pairs).
 
     Returns:
         s, R (3, 3), t (3,) mapping the model's frame onto the truth's.
@@ -231,17 +237,29 @@ def align_rest(model: Mesh, frame: HandFrame | None, true: Mesh, scale: bool = F
     keep = _beyond(frame, Vm, margin_mm)
     A = Vm[keep]
     s, R, t = 1.0, np.eye(3), np.zeros(3)
+
+    def every_kth(X: np.ndarray) -> np.ndarray:
+        return X if max_points is None or len(X) <= max_points else X[:: -(-len(X) // max_points)]
+
     if Vm.shape == Vt.shape and np.array_equal(Fm, Ft):
         # One topology (the same subdivision of one control mesh): the vertices correspond,
         # which gives the ICP its start (and the answer, where only a motion separates them).
         s, R, t = similarity_align(A, Vt[keep], scale)
+    # Both surfaces stay where they are and the query points move: a similarity maps
+    # closest points to closest points, so each AABB tree is built once (a rebuild per
+    # call was 90 % of the time: 1.8 s for a full-resolution truth).
+    Vt, Vm = np.ascontiguousarray(Vt, dtype=np.float64), np.ascontiguousarray(Vm, dtype=np.float64)
+    Ft, Fm = np.ascontiguousarray(Ft, dtype=np.int64), np.ascontiguousarray(Fm, dtype=np.int64)
+    tree_t, tree_m = igl.AABB(), igl.AABB()
+    tree_t.init(Vt, Ft)
+    tree_m.init(Vm, Fm)
+    A = every_kth(A)
     for _ in range(iterations):
         X = s * A @ R.T + t
-        C1 = np.asarray(igl.point_mesh_squared_distance(np.ascontiguousarray(X), Vt, Ft)[2])
-        Q = Vt[_beyond(None if frame is None else frame.mapped(s, R, t), Vt, margin_mm)]
-        Vmx = np.ascontiguousarray(s * Vm @ R.T + t)
-        C2 = np.asarray(igl.point_mesh_squared_distance(np.ascontiguousarray(Q), Vmx, Fm)[2])
-        back = ((C2 - t) @ R) / s  # the model-side points, in the model's own frame
+        C1 = np.asarray(tree_t.squared_distance(Vt, Ft, np.ascontiguousarray(X))[2])
+        Q = every_kth(Vt[_beyond(None if frame is None else frame.mapped(s, R, t), Vt, margin_mm)])
+        Qm = np.ascontiguousarray(((Q - t) @ R) / s)  # the truth's points in the model's frame
+        back = np.asarray(tree_m.squared_distance(Vm, Fm, Qm)[2])  # the model-side points, model frame
         s1, R1, t1 = similarity_align(np.vstack([A, back]), np.vstack([C1, Q]), scale)
         moved = abs(s1 - s) + np.linalg.norm(R1 - R) + np.linalg.norm(t1 - t)
         s, R, t = s1, R1, t1
