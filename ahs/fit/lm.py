@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -84,8 +85,12 @@ class LMConfig:
         gtol: stop when |J^T r|_inf < gtol.
         xtol: stop when the step norm < xtol.
         mu0: initial damping (relative to D = diag(J^T J), dimensionless).
-        linear_solver: "splu", "cg" or "auto" (splu up to ``auto_direct_max`` reduced
-            unknowns, else CG).
+        linear_solver: "splu", "cg" or "auto" (a direct solve up to ``auto_direct_max``
+            reduced unknowns, else CG).  A direct solve of a system of at most
+            ``dense_max`` unknowns whose matrix is at least ``dense_fill`` full uses
+            dense Cholesky (LAPACK, every core) instead of SuperLU: measured on the
+            render refinement's 3288-unknown system (14 % full, 15 frames, 2 cores),
+            SuperLU 0.95 s, dense Cholesky 0.3 s with the same step to 1e-13.
         cg_rtol, cg_maxiter: CG settings (an inexact, truncated-Newton step: LM's
             acceptance test guards it).
         max_rejections: stop after this many consecutive rejected steps (0: never); for
@@ -107,6 +112,8 @@ class LMConfig:
     mu0: float = 1e-4
     linear_solver: str = "auto"
     auto_direct_max: int = 8000
+    dense_max: int = 6000
+    dense_fill: float = 0.02
     cg_rtol: float = 1e-3
     cg_maxiter: int = 500
     max_rejections: int = 0
@@ -246,6 +253,13 @@ def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig,
         Minv = spla.LinearOperator(S.shape, matvec=prec)
         x, info = spla.cg(S, b, rtol=cfg.cg_rtol, maxiter=cfg.cg_maxiter, M=Minv)
         return x
+    n = S.shape[0]
+    if n <= cfg.dense_max and S.nnz >= cfg.dense_fill * n * n:
+        try:
+            c = sla.cho_factor(S.toarray(), overwrite_a=True, check_finite=False)
+            return sla.cho_solve(c, b, check_finite=False)
+        except np.linalg.LinAlgError:  # not numerically positive definite: pivoted LU
+            pass
     return _splu(S).solve(b)
 
 

@@ -184,3 +184,28 @@ def test_a_stage_point_count_survives_the_config_round_trip():
     assert back.stages[0].points == 123 and back == cfg
     old = {"stages": [{"name": "pose", "unknowns": ["theta", "corr"], "max_iterations": 5}]}
     assert corr.CorrespondenceConfig.from_dict(old).stages[0].points == 0  # configs written before it
+
+
+def test_a_small_dense_system_is_solved_by_dense_cholesky_with_the_same_step(rng, monkeypatch):
+    """Below ``dense_max`` unknowns and above ``dense_fill``, the direct solve is dense
+    Cholesky; its step is SuperLU's, and a matrix Cholesky refuses falls back to LU."""
+    import scipy.linalg as sla
+
+    J = sp.random(400, 120, density=0.2, random_state=np.random.default_rng(3), format="csr")
+    r = rng.standard_normal(400)
+    g, D = J.T @ r, np.asarray(J.multiply(J).sum(axis=0)).ravel() + 1e-3
+    calls = []
+    real = sla.cho_factor
+    monkeypatch.setattr(lm.sla, "cho_factor", lambda *a, **k: calls.append(1) or real(*a, **k))
+    dense = lm.solve_damped(J, g, 1e-3, D, lm.LMConfig())
+    assert calls, "the dense path was not taken"
+    sparse = lm.solve_damped(J, g, 1e-3, D, lm.LMConfig(dense_max=0))
+    assert len(calls) == 1  # dense_max=0: SuperLU
+    np.testing.assert_allclose(dense, _direct_step(J, g, 1e-3, D), rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(dense, sparse, rtol=1e-8, atol=1e-12)
+
+    def refuse(*a, **k):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(lm.sla, "cho_factor", refuse)
+    np.testing.assert_allclose(lm.solve_damped(J, g, 1e-3, D, lm.LMConfig()), sparse, rtol=1e-10, atol=1e-14)
