@@ -54,6 +54,7 @@ LM iteration in :attr:`FitOutcome.history`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -62,8 +63,10 @@ from typing import Any, Callable
 
 import igl
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ahs.fit import energy as en
+from ahs.fit import forked
 from ahs.fit.lm import LMConfig, levenberg_marquardt, print_progress
 from ahs.fit.types import FitData, FitOutcome, FitParams
 from ahs.model import kinematics as kin
@@ -151,6 +154,10 @@ class CorrespondenceConfig:
             with it only in a second pose stage after the first, the little finger
             stayed at +11.5 mm.  Each hypothesis is a local minimum of the same
             objective, so the lower energy chooses.  Costs a second pose stage.
+        parallel_hypotheses: run the second pose hypothesis in a forked child process
+            while the first runs here, one core each (:mod:`ahs.fit.forked`; where fork
+            is unavailable or one core is usable, one after the other).  The result
+            is the same either way.
         stop_move_mm: a stage stops when, for ``stop_patience`` accepted LM steps in a
             row, no core vertex or rest joint moved by this much, nor the posed
             joints of the median frame (mm; 0 = off): what the user takes away
@@ -180,6 +187,7 @@ class CorrespondenceConfig:
     screen_max_fraction: float = 0.5
     repose_iterations: int = 15
     pose_hypotheses: bool = True
+    parallel_hypotheses: bool = True
     stop_move_mm: float = 0.1
     stop_patience: int = 2
     mu_min: float = 1e-6
@@ -519,12 +527,38 @@ class CorrespondenceFitter:
         cfg = self.config
         t = time.perf_counter()
         fresh0 = self._fresh.copy()
-        a, res_a = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left, cb, it0)
-        self._fresh[:] = fresh0
-        left_b = left - (time.perf_counter() - t)
         # Its own stage name in the history: its energies leave the silhouette out.
-        b, res_b = self._lifted_stage(model, dataclasses.replace(stage, name=stage.name + ":no_silhouette"), state,
-                                      pts, nrm, frame_of, keep, F, gaps, None, left_b, cb, it0 + res_a.iterations)
+        stage_b = dataclasses.replace(stage, name=stage.name + ":no_silhouette")
+
+        def run_b(left_b: float, it_b: int, cb_b: Callable) -> tuple[en.State, Any, int]:
+            n0 = self._n_reprojected
+            b, res_b = self._lifted_stage(model, stage_b, state, pts, nrm, frame_of, keep, F, gaps, None, left_b,
+                                          cb_b, it_b)
+            return b, res_b, self._n_reprojected - n0
+
+        child = forked.start(run_b, left, it0, lambda e: None) if cfg.parallel_hypotheses else None
+        try:
+            with threadpool_limits(1) if child is not None else contextlib.nullcontext():
+                a, res_a = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left, cb,
+                                              it0)
+            out_b = None
+            if child is not None:
+                try:
+                    out_b = child.result()
+                except forked.ChildFailed:
+                    out_b = None  # run it here, as without a second core
+                child = None
+        finally:
+            if child is not None:
+                child.cancel()
+        if out_b is None:
+            self._fresh[:] = fresh0  # b starts where a started; it leaves the marks a left
+            b, res_b, _ = run_b(left - (time.perf_counter() - t), it0 + res_a.iterations, cb)
+        else:  # the child's marks were its own: a's (the same points) stand
+            b, res_b, n_b = out_b
+            self._n_reprojected += n_b
+            for e in res_b.history:  # the child's iterations, numbered after the first run's
+                cb({**e, "iteration": e["iteration"] + res_a.iterations})
         idx = stage_points(frame_of, keep, stage.points)
         prob = en.Problem(model, pts[idx], nrm[idx], frame_of[idx], F, cfg.energy, (), cfg.use_instances, gaps, sil)
 

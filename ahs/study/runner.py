@@ -123,8 +123,11 @@ def _prepare_worker() -> None:
     import drjit as dr
     from threadpoolctl import threadpool_limits
 
+    from ahs.fit import forked
+
     dr.set_thread_count(1)
     threadpool_limits(1)
+    forked.disable()  # the pool already keeps every core busy: no second process per fit
     _PREPARED = True
 
 

@@ -280,7 +280,9 @@ def test_pose_hypotheses_keep_each_frames_lower_energy_run(hand, monkeypatch):
 
     monkeypatch.setattr(CorrespondenceFitter, "_lifted_stage", spy)
     ecfg = en.EnergyConfig(lambda_m2d=5.0)
-    cfg = CorrespondenceConfig(energy=ecfg, stages=(Stage("pose", ("theta", "corr"), 4),))
+    # In one process, so that the spy sees both runs (the parallel path: next test).
+    cfg = CorrespondenceConfig(energy=ecfg, stages=(Stage("pose", ("theta", "corr"), 4),),
+                               parallel_hypotheses=False)
     out = CorrespondenceFitter(cfg).fit(hand, data, syn.init)
     assert [r[0] for r in runs] == ["pose", "pose:no_silhouette"]
     for name in ("pose", "pose:no_silhouette"):  # each run's own history descends
@@ -303,3 +305,43 @@ def test_pose_hypotheses_keep_each_frames_lower_energy_run(hand, monkeypatch):
     runs.clear()
     CorrespondenceFitter(replace(cfg, pose_hypotheses=False)).fit(hand, data, syn.init)
     assert len(runs) == 1 and runs[0][1] is not None
+
+
+def test_the_second_pose_hypothesis_in_a_child_process_gives_the_same_fit(hand):
+    """parallel_hypotheses runs the no-silhouette run in a forked child: the poses,
+    correspondences, history (stage names, iteration numbers, energies) and the next
+    stage are those of the run in one process."""
+    from dataclasses import replace
+
+    from threadpoolctl import threadpool_limits
+
+    from ahs.fit import forked
+
+    if forked.usable_cores() < 2:
+        pytest.skip("one usable core: the hypotheses run one after the other anyway")
+    rng = np.random.default_rng(5)
+    syn = make_problem(hand, rng, n_frames=2, n_points=150, rot_deg=10.0, trans_m=0.01)
+    masks = _masks_from_truth(hand, syn, syn.data.intrinsics, [1.0, 0.6])
+    data = replace(syn.data, frames=tuple(replace(fr, mask=m, depth=np.zeros(m.shape))
+                                          for fr, m in zip(syn.data.frames, masks)))
+    # A pose stage on a subset of the points, then one with them all: the second
+    # re-projects the points the first left out, wherever the first left the poses.
+    cfg = CorrespondenceConfig(energy=en.EnergyConfig(lambda_m2d=5.0),
+                               stages=(Stage("pose", ("theta", "corr"), 4, points=60),
+                                       Stage("shape", ("core", "kappa", "theta", "inst", "corr"), 2)))
+    seen = []
+    par = CorrespondenceFitter(cfg, callback=seen.append).fit(hand, data, syn.init)
+    with threadpool_limits(1):  # as both runs are in the parallel path (BLAS sums in another order with 2)
+        ser = CorrespondenceFitter(replace(cfg, parallel_hypotheses=False)).fit(hand, data, syn.init)
+    # (The shape stage after it runs BLAS on two threads: sums in another order.)
+    np.testing.assert_allclose(par.params.theta, ser.params.theta, rtol=0, atol=1e-8)
+    assert par.extra["face_idx"] == ser.extra["face_idx"]
+    np.testing.assert_allclose(par.extra["uv"], ser.extra["uv"], rtol=0, atol=1e-6)
+    assert par.extra["n_reprojected"] == ser.extra["n_reprojected"]
+    key = [(h["stage"], h["iteration"]) for h in par.history]
+    assert key == [(h["stage"], h["iteration"]) for h in ser.history]
+    assert {k[0] for k in key} == {"pose", "pose:no_silhouette", "shape"}
+    np.testing.assert_allclose([h["energy"] for h in par.history], [h["energy"] for h in ser.history],
+                               rtol=1e-9)
+    assert [e["iteration"] for e in seen] == [k[1] for k in key]  # the callback saw the child's too
+    assert par.extra["pose_hypotheses"] == ser.extra["pose_hypotheses"]

@@ -1,0 +1,139 @@
+"""Run one function in a forked child process while the parent goes on with its own work.
+
+Why: the correspondence fit's first pose stage runs twice from the same start, with and
+without the silhouette term (:attr:`ahs.fit.correspondence.CorrespondenceConfig.pose_hypotheses`).
+The two LM runs are independent and each is single-threaded Python and SciPy for most
+of its time (the fitter kept one of two cores busy), so the second runs in a child
+process, one core each.
+
+Fork, not spawn: the child shares the parent's model, data and caches without pickling
+them, and starts at once.  It runs only NumPy, SciPy and libigl code and leaves through
+``os._exit`` (multiprocessing's fork start), so the parent's Mitsuba / Dr.Jit state (its
+thread pool) is neither used nor torn down in the child.  Both sides hold BLAS to one
+thread while they run side by side (threadpoolctl), so two processes do not share two
+cores four ways.
+
+Where fork is unavailable (Windows), only one core is usable, the process may not have
+children (a daemonic worker, e.g. Dask's) or the work is already spread over the cores
+(:func:`disable`: the study runner's worker processes), :func:`start` returns None and
+the caller runs the work itself; when the child fails (an exception, or it died),
+:meth:`Forked.result` raises :class:`ChildFailed` and the caller may do the same.  On
+Linux the child is killed with its parent (``PR_SET_PDEATHSIG``): a fit stopped by
+``kill -9`` leaves no orphan computing on.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import traceback
+from typing import Any, Callable
+
+__all__ = ["ChildFailed", "Forked", "disable", "start", "usable_cores"]
+
+_ENABLED = True
+
+
+def disable() -> None:
+    """No more children from this process (:func:`start` returns None from now on):
+    for worker processes of a pool that already keeps every core busy."""
+    global _ENABLED
+    _ENABLED = False
+
+
+class ChildFailed(RuntimeError):
+    """The child raised (the message is its traceback) or died without a result."""
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class Forked:
+    """A running child; :meth:`result` waits for its return value, :meth:`cancel` stops it."""
+
+    def __init__(self, proc: Any, conn: Any):
+        self._proc, self._conn = proc, conn
+
+    def result(self) -> Any:
+        """The function's return value (blocks until the child sends it).
+
+        Raises:
+            ChildFailed: the function raised in the child, or the child died.
+        """
+        try:
+            ok, payload = self._conn.recv()
+        except (EOFError, OSError):
+            self._proc.join()
+            raise ChildFailed(f"the child process died (exit code {self._proc.exitcode})") from None
+        finally:
+            self._conn.close()
+        self._proc.join()
+        if not ok:
+            raise ChildFailed(payload)
+        return payload
+
+    def cancel(self) -> None:
+        """Stop the child if it still runs (idempotent)."""
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._proc.join()
+        self._conn.close()
+
+
+def _die_with_parent() -> None:
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the parent's cancel() is all there is
+        pass
+
+
+def _child(conn: Any, fn: Callable[..., Any], args: tuple[Any, ...], parent: int) -> None:
+    from threadpoolctl import threadpool_limits
+
+    _die_with_parent()
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+    try:
+        with threadpool_limits(1):
+            out = fn(*args)
+        conn.send((True, out))
+    except BaseException as e:  # noqa: BLE001 - everything goes back to the parent
+        try:
+            conn.send((False, "".join(traceback.format_exception(e)).rstrip()))
+        except Exception:  # noqa: BLE001 - the parent is gone or the payload does not pickle
+            pass
+    finally:
+        conn.close()
+
+
+def start(fn: Callable[..., Any], *args: Any) -> Forked | None:
+    """Run ``fn(*args)`` in a forked child; None where that cannot help (see the module).
+
+    ``fn`` and its result must be picklable only as far as the result goes: the
+    function itself is inherited through fork.  The caller should call
+    :meth:`Forked.result` (or :meth:`Forked.cancel` when it stops early).
+    """
+    if not _ENABLED or usable_cores() < 2 or "fork" not in mp.get_all_start_methods():
+        return None
+    if mp.current_process().daemon:  # multiprocessing forbids children here
+        return None
+    ctx = mp.get_context("fork")
+    r, w = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(w, fn, args, os.getpid()), daemon=True)
+    try:
+        proc.start()
+    except (OSError, AssertionError):  # out of processes or memory; not allowed
+        r.close()
+        w.close()
+        return None
+    w.close()
+    return Forked(proc, r)

@@ -1,0 +1,71 @@
+"""The forked child of ahs.fit.forked: results, failures, and when it declines to fork."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from ahs.fit import forked
+
+needs_fork = pytest.mark.skipif(forked.usable_cores() < 2 or not hasattr(os, "fork"),
+                                reason="needs fork and two usable cores")
+
+
+def _pid_and_sum(a: np.ndarray) -> tuple[int, float]:
+    return os.getpid(), float(a.sum())
+
+
+@needs_fork
+def test_the_child_returns_the_function_s_value_from_another_process():
+    a = np.arange(10.0)
+    child = forked.start(_pid_and_sum, a)
+    assert child is not None
+    pid, total = child.result()
+    assert pid != os.getpid() and total == 45.0
+
+
+def _boom() -> None:
+    raise ValueError("the child's own message")
+
+
+@needs_fork
+def test_an_exception_in_the_child_comes_back_as_child_failed_with_its_traceback():
+    child = forked.start(_boom)
+    with pytest.raises(forked.ChildFailed, match="the child's own message"):
+        child.result()
+
+
+def _die() -> None:
+    os._exit(3)
+
+
+@needs_fork
+def test_a_child_that_dies_without_a_result_is_reported():
+    child = forked.start(_die)
+    with pytest.raises(forked.ChildFailed, match="exit code 3"):
+        child.result()
+
+
+def _sleep() -> None:
+    import time
+
+    time.sleep(60)
+
+
+@needs_fork
+def test_cancel_stops_a_running_child():
+    child = forked.start(_sleep)
+    child.cancel()
+    assert not child._proc.is_alive()
+    child.cancel()  # idempotent
+
+
+def test_a_disabled_process_does_not_fork(monkeypatch):
+    monkeypatch.setattr(forked, "_ENABLED", True)
+    forked.disable()
+    assert forked.start(_pid_and_sum, np.zeros(1)) is None
+    monkeypatch.setattr(forked, "_ENABLED", True)
+    monkeypatch.setattr(forked, "usable_cores", lambda: 1)
+    assert forked.start(_pid_and_sum, np.zeros(1)) is None
