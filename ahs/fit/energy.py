@@ -849,10 +849,15 @@ class Problem:
                     if pt_cols:
                         cc = np.concatenate(pt_cols)  # (N, W), points in order
                         vv = np.concatenate([v[:, sl] for v in pt_vals])  # (N, 3, W)
-                        W = cc.shape[1]
+                        # The supports are padded to one width with zero weights: 46 % of
+                        # the entries of a shape-stage J were exact zeros, which every
+                        # later product (the Schur complement, J^T J, J^T r) paid for.
+                        keep = vv.ravel() != 0.0
+                        ip = np.zeros(nr + 1, dtype=np.int64)
+                        np.cumsum(keep.reshape(nr, -1).sum(axis=1), out=ip[1:])
                         blk = sp.csr_matrix(
-                            (vv.ravel(), np.broadcast_to(cc[:, None, :], vv.shape).ravel(),
-                             np.arange(nr + 1, dtype=np.int64) * W), shape=(nr, nc))
+                            (vv.ravel()[keep], np.broadcast_to(cc[:, None, :], vv.shape).ravel()[keep], ip),
+                            shape=(nr, nc))
                     else:
                         blk = sp.csr_matrix((nr, nc))
                 else:

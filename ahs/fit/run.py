@@ -33,6 +33,9 @@ class DataConfig:
 
     Attributes:
         n_points: hand points per frame used by the fit (spatially even subsample).
+            500, the size every shipped study fits at (the held-out accuracy of the
+            README is measured there); 800 cost the 15-frame bench fit's shape stage
+            7.1 s per LM iteration against 5.6 s, for no accuracy the studies saw.
         seed: seed of the subsample.
         frames: which of the sequence's frames are fitted: ``"all"``, or ``"even"`` /
             ``"odd"``: the 1st, 3rd, 5th, ... / the 2nd, 4th, ... frame of the folder in
@@ -43,7 +46,7 @@ class DataConfig:
             :func:`ahs.fit.data.select_frames`.
     """
 
-    n_points: int = 800
+    n_points: int = 500
     seed: int = 0
     frames: str = "all"
 

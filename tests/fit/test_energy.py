@@ -447,3 +447,24 @@ def test_a_pose_only_problem_reuses_its_shape_terms_exactly(hand, rng):
     moving = en.Problem(*args[:6], en.BLOCKS, *args[7:])
     moving.evaluate(st, True)
     assert moving._shape_cache is None  # a problem that moves the shape never caches
+
+
+def test_the_point_rows_of_the_jacobian_store_no_explicit_zeros(hand, rng):
+    """The patch supports are padded to one width with zero weights; those entries are
+    dropped when the data and normal rows are assembled (the Schur complement and J^T J
+    would pay for them), and what remains is the same matrix."""
+    prob, st = small_problem(hand, rng, F=2, n=30)
+    ev = prob.evaluate(st, True)
+    J = ev["J"].tocsr()
+    rows = ev["point_rows"].ravel()
+    sub = J[rows]
+    assert sub.nnz > 0 and np.all(sub.data != 0.0)
+    # Dense columns through the point rows agree with a central difference of the residuals.
+    d = rng.standard_normal(J.shape[1]) * 1e-7
+    lay = prob.layout
+    o, n_corr = lay.offsets["corr"], lay.sizes["corr"]
+    d[o : o + n_corr] = 0.0  # the correspondences move by walking, checked elsewhere
+    r_plus = prob.evaluate(prob.retract(st, d), False)["r"]
+    r_minus = prob.evaluate(prob.retract(st, -d), False)["r"]
+    fd = (r_plus - r_minus)[rows] / 2.0
+    np.testing.assert_allclose(sub @ d, fd, rtol=1e-4, atol=1e-9 * np.abs(fd).max() + 1e-12)
