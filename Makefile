@@ -15,8 +15,12 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/ahs run experiments/quickstart.toml
 
+# Two test processes (pytest-xdist), each test file in one of them (module fixtures are
+# built once); PYTEST_WORKERS=0 runs everything in this process.
+PYTEST_WORKERS ?= 2
+
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile)
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache
