@@ -15,7 +15,8 @@ cores four ways.
 
 Where fork is unavailable (Windows), only one core is usable, the process may not have
 children (a daemonic worker, e.g. Dask's) or the work is already spread over the cores
-(:func:`disable`: the study runner's worker processes), :func:`start` returns None and
+(:func:`shared_cores`: the study runner's workers, unless a task runs alone),
+:func:`start` returns None and
 the caller runs the work itself; when the child fails (an exception, or it died),
 :meth:`Forked.result` raises :class:`ChildFailed` and the caller may do the same.  On
 Linux the child is killed with its parent (``PR_SET_PDEATHSIG``): a fit stopped by
@@ -24,21 +25,55 @@ Linux the child is killed with its parent (``PR_SET_PDEATHSIG``): a fit stopped 
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
+import threading
 import traceback
+from collections.abc import Iterator
 from typing import Any, Callable
 
-__all__ = ["ChildFailed", "Forked", "disable", "start", "usable_cores"]
+__all__ = ["ChildFailed", "Forked", "allow", "allowed", "disable", "shared_cores", "start", "usable_cores"]
 
 _ENABLED = True
+_SHARED = 0  # tasks running in :func:`shared_cores` scopes of this process
+_LOCK = threading.Lock()
+
+
+def allow(flag: bool) -> None:
+    """Whether :func:`start` may fork in this process from now on (False: it returns
+    None)."""
+    global _ENABLED
+    _ENABLED = bool(flag)
+
+
+def allowed() -> bool:
+    """Whether :func:`start` may fork in this process now: allowed, and no
+    :func:`shared_cores` scope is open."""
+    return _ENABLED and _SHARED == 0
 
 
 def disable() -> None:
-    """No more children from this process (:func:`start` returns None from now on):
-    for worker processes of a pool that already keeps every core busy."""
-    global _ENABLED
-    _ENABLED = False
+    """No more children from this process (``allow(False)``)."""
+    allow(False)
+
+
+@contextlib.contextmanager
+def shared_cores(shared: bool = True) -> Iterator[None]:
+    """A scope in which this process shares the cores with other work (``shared``
+    True): no forking while any such scope is open, in any thread.  The study runner's
+    workers run every task that does not run alone in one."""
+    global _SHARED
+    if not shared:
+        yield
+        return
+    with _LOCK:
+        _SHARED += 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _SHARED -= 1
 
 
 class ChildFailed(RuntimeError):
@@ -122,7 +157,7 @@ def start(fn: Callable[..., Any], *args: Any) -> Forked | None:
     function itself is inherited through fork.  The caller should call
     :meth:`Forked.result` (or :meth:`Forked.cancel` when it stops early).
     """
-    if not _ENABLED or usable_cores() < 2 or "fork" not in mp.get_all_start_methods():
+    if not allowed() or usable_cores() < 2 or "fork" not in mp.get_all_start_methods():
         return None
     if mp.current_process().daemon:  # multiprocessing forbids children here
         return None

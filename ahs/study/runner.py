@@ -123,12 +123,19 @@ def _prepare_worker() -> None:
     import drjit as dr
     from threadpoolctl import threadpool_limits
 
-    from ahs.fit import forked
-
     dr.set_thread_count(1)
     threadpool_limits(1)
-    forked.disable()  # the pool already keeps every core busy: no second process per fit
     _PREPARED = True
+
+
+def _run_task(fn: Callable[..., Any], alone: bool, kwargs: dict[str, Any]) -> Any:
+    """Run one task in a worker; ``alone``: no other task runs beside it, so a fit may
+    run its second pose hypothesis in a child process (:mod:`ahs.fit.forked`; the
+    result is the same either way, BLAS being single-threaded in workers)."""
+    from ahs.fit import forked
+
+    with forked.shared_cores(not alone):
+        return fn(**kwargs)
 
 
 def task_simulate(out: str, spec: dict[str, Any], force: bool = False, simulator: str = "template") -> str:
@@ -248,10 +255,16 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
     try:
         while pending or running:
             if error is None:
-                for t in [t for t in pending if all(a in done for a in t.after)]:
+                ready = [t for t in pending if all(a in done for a in t.after)]
+                for t in ready:
                     if len(running) >= n_slots:
                         break
-                    running[ex.submit(t.fn, **t.kwargs)] = (t, time.perf_counter())
+                    # A task that runs alone (nothing else running or ready, e.g. the
+                    # quickstart's correspondence fit that its "both" fit waits for) may
+                    # use a second process of its own (ahs.fit.forked); others leave
+                    # the cores to the pool.
+                    alone = not running and len(ready) == 1
+                    running[ex.submit(_run_task, t.fn, alone, t.kwargs)] = (t, time.perf_counter())
                     pending.remove(t)
             if not running:
                 if error is None and pending:

@@ -69,3 +69,12 @@ def test_a_disabled_process_does_not_fork(monkeypatch):
     monkeypatch.setattr(forked, "_ENABLED", True)
     monkeypatch.setattr(forked, "usable_cores", lambda: 1)
     assert forked.start(_pid_and_sum, np.zeros(1)) is None
+
+
+def test_no_child_while_the_cores_are_shared(monkeypatch):
+    monkeypatch.setattr(forked, "_ENABLED", True)
+    with forked.shared_cores():
+        assert not forked.allowed() and forked.start(_pid_and_sum, np.zeros(1)) is None
+        with forked.shared_cores(False):  # a scope that does not share leaves it so
+            assert not forked.allowed()
+    assert forked.allowed()

@@ -107,3 +107,29 @@ def test_runner_reuses_finished_tasks_and_honours_dependencies(tmp_path):
     with ThreadPoolExecutor(2) as ex:
         run_tasks(make(), ex, force=True)
     assert calls == ["A", "B", "B", "A", "B"]
+
+
+def test_only_a_task_that_runs_alone_may_fork_a_second_process(tmp_path):
+    """The runner lets a fit use a child process (ahs.fit.forked) only when nothing
+    else runs or is ready beside it; the process's own setting is restored after."""
+    import threading
+
+    from ahs.fit import forked
+
+    seen = {}
+    gate = threading.Barrier(2, timeout=30)
+
+    def fn(out, value, wait):
+        seen[value] = forked.allowed()
+        if wait:
+            gate.wait()  # c and d run at the same time
+        return _write(out, value)
+
+    def task(k, after=(), wait=False):
+        return Task(k, fn, {"out": str(tmp_path / k), "value": k, "wait": wait}, tmp_path / k, after=after)
+
+    before = forked.allowed()
+    with ThreadPoolExecutor(2) as ex:
+        run_tasks([task("a"), task("b", ("a",)), task("c", ("b",), True), task("d", ("b",), True)], ex)
+    assert seen == {"a": True, "b": True, "c": False, "d": False}
+    assert forked.allowed() == before
