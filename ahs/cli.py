@@ -26,6 +26,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"ahs: error: {message}\n")
 
 
+def _positive_int(text: str) -> int:
+    """An argparse type: a whole number >= 1 (argparse turns the error into one line)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return n
+
+
 def _build_parser() -> argparse.ArgumentParser:
     # The fixed sets of values come from where the package defines them (light modules only).
     from ahs.bench import FIT_SIMULATORS
@@ -108,6 +119,8 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the tasks on this Dask distributed scheduler (e.g. tcp://host:8786); "
                         "default: local processes")
+    r.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
+                   help="local worker processes (default: one per core; not with --scheduler)")
     r.add_argument("--force", action="store_true", help="redo finished tasks")
     r.add_argument("--no-report", action="store_true", help="do not build outputs/<name>/report/")
     r.add_argument("--smoke", action="store_true", help="the config's small [smoke] size")
@@ -289,7 +302,7 @@ def _run(args: argparse.Namespace) -> int:
     if not args.config.is_file():
         raise InputError("no such experiment file", args.config)
     summary = run_and_report(args.config, args.overrides, force=args.force, smoke=args.smoke,
-                             outputs=args.outputs, scheduler=args.scheduler,
+                             outputs=args.outputs, scheduler=args.scheduler, jobs=args.jobs,
                              report=False if args.no_report else None)
     if summary.get("skipped"):
         print(f"ahs: {summary['experiment']}: skipped ({summary['skipped']})")
@@ -314,7 +327,7 @@ def _demo(args: argparse.Namespace) -> int:
     if not config.is_file():
         raise InputError("the quickstart config is not there (ahs demo runs from a checkout of ahs)", config)
     args.config, args.force, args.smoke, args.scheduler, args.no_report = config, False, False, None, False
-    args.overrides = []
+    args.overrides, args.jobs = [], None
     return _run(args)
 
 

@@ -156,3 +156,14 @@ def test_every_enumerated_value_parses():
                 assert (a.sensor, a.noise, a.background) == (sensor, noise, bg)
     a = p.parse_args(["simulate", "--out", "x"])
     assert (a.sensor, a.hand, a.noise, a.background, a.simulator) == ("sr300", "left", "sensor", "wall", "template")
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two"])
+def test_jobs_must_be_a_whole_number_of_at_least_one(value, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["run", str(REPO / "experiments" / "quickstart.toml"), "--smoke", "--outputs", str(tmp_path / "o"),
+              "--jobs", value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ahs: error: argument --jobs: expected a whole number >= 1")
+    assert not (tmp_path / "o").exists()

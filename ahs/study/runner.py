@@ -179,15 +179,21 @@ def task_sample(fit: str, sample: dict[str, Any], force: bool = False) -> str:
 
 
 # -- executors --------------------------------------------------------------------------------
-def make_executor(scheduler: str | None, n_tasks: int) -> tuple[Executor, Callable[[], None]]:
+def make_executor(scheduler: str | None, n_tasks: int, jobs: int | None = None
+                  ) -> tuple[Executor, Callable[[], None]]:
     """The executor for ``scheduler`` and a function that releases it.
 
-    ``None``: local worker processes, one per core (at most ``n_tasks``).  Otherwise the
-    address of a Dask distributed scheduler; its workers need ``ahs`` installed.
+    ``None``: local worker processes, ``jobs`` of them (default one per usable core; at
+    most ``n_tasks``).  Otherwise the address of a Dask distributed scheduler; its
+    workers need ``ahs`` installed (``jobs`` does not apply: the cluster sizes itself).
     """
+    if jobs is not None and not (isinstance(jobs, int) and jobs >= 1):
+        raise InputError(f"--jobs must be a whole number >= 1, got {jobs!r}")
     if scheduler is None:
-        ex = ProcessPoolExecutor(max_workers=max(1, min(n_tasks, os.cpu_count() or 1)),
-                                 initializer=_ignore_sigint)
+        from ahs.fit.forked import usable_cores
+
+        n = usable_cores() if jobs is None else jobs
+        ex = ProcessPoolExecutor(max_workers=max(1, min(n_tasks, n)), initializer=_ignore_sigint)
 
         def close() -> None:
             # Called when every task is done, or on Ctrl-C / an error: then the running
@@ -415,7 +421,8 @@ def _check_outputs_match(root: Path, resolved: dict[str, Any]) -> None:
 
 def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = (), force: bool = False,
                    smoke: bool = False, outputs: str | Path = "outputs",
-                   executor: Executor | None = None, scheduler: str | None = None) -> dict[str, Any]:
+                   executor: Executor | None = None, scheduler: str | None = None,
+                   jobs: int | None = None) -> dict[str, Any]:
     """Run (or resume) the experiment in ``path``; returns its summary.
 
     Args:
@@ -426,6 +433,7 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
         outputs: the outputs root.
         executor: run the tasks here (tests); else :func:`make_executor` (``scheduler``).
         scheduler: address of a Dask distributed scheduler; None: local processes.
+        jobs: local worker processes (``--jobs``; default one per usable core).
 
     A study of given sequences that finds none (its ``sequences_in`` folders are not
     there) is skipped: one line says why, nothing is written, and the returned summary
@@ -462,7 +470,7 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     close = None
     if executor is None and any(force or not t.done() for t in tasks):
         # Before anything is written: an unreachable scheduler leaves no outputs.
-        executor, close = make_executor(scheduler, len(tasks))
+        executor, close = make_executor(scheduler, len(tasks), jobs)
     try:
         root.mkdir(parents=True, exist_ok=True)
         write_json(root / "config.json", {"config": resolved, "source": str(path), "smoke": smoke,

@@ -133,3 +133,16 @@ def test_only_a_task_that_runs_alone_may_fork_a_second_process(tmp_path):
         run_tasks([task("a"), task("b", ("a",)), task("c", ("b",), True), task("d", ("b",), True)], ex)
     assert seen == {"a": True, "b": True, "c": False, "d": False}
     assert forked.allowed() == before
+
+
+def test_jobs_sets_the_local_worker_count():
+    from ahs.study.runner import make_executor
+
+    for jobs, n_tasks, want in ((1, 5, 1), (3, 5, 3), (3, 2, 2)):
+        ex, close = make_executor(None, n_tasks, jobs)
+        try:
+            assert ex._max_workers == want
+        finally:
+            close()
+    with pytest.raises(InputError, match="--jobs"):
+        make_executor(None, 5, 0)
