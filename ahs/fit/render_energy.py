@@ -54,8 +54,10 @@ smooth surface), so treating thousands of pixels as independent would make the
 data overwhelm every prior and report far too much confidence.  Each frame's data
 terms are weighted by ``points_equivalent / n_observed`` (``n_observed``: observed
 hand pixels at the render stride): a frame counts as much as ``points_equivalent``
-independent points whatever the resolution, the same as the correspondence fit's
-800 points per frame, so the priors keep their supplement weights.
+independent points whatever the resolution (800: the correspondence fit's points per
+frame when this was tuned; it fits 500 by default now, as every study did, and the
+studies measured the refinement with 800 here), so the priors keep their supplement
+weights.
 
 Priors are the correspondence fitter's (:class:`ahs.fit.energy.Problem` with no data
 points): core ARAP against the retargeted template, skeleton, core L2, pose prior and

@@ -196,6 +196,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     import shutil
 
     from ahs.fit.data import prepare_data
+    from ahs.fit.run import DataConfig
     from ahs.infer.diagnostics import diagnose, posterior_samples, summary, to_inference_data, write_netcdf
     from ahs.infer.sampler import ChainFileError, run_sampler
     from ahs.io.atomic import atomic_dir, write_json
@@ -204,8 +205,8 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     result_bytes = (fit.path / "result.json").read_bytes()
     work = fit.path / ".ahs-posterior.partial"
     dcfg = fit.config.get("data", {})
-    data = prepare_data(seq, n_points=int(dcfg.get("n_points", 800)), seed=int(dcfg.get("seed", 0)),
-                        frames=str(dcfg.get("frames", "all")))
+    n_points = int(dcfg.get("n_points", DataConfig().n_points))  # every fit records its own
+    data = prepare_data(seq, n_points=n_points, seed=int(dcfg.get("seed", 0)), frames=str(dcfg.get("frames", "all")))
     if data.stems != fit.stems:
         raise InputError(f"the sequence's frames {list(data.stems)} are not the fitted ones {list(fit.stems)}",
                          seq)
