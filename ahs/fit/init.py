@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -462,6 +463,40 @@ def _viterbi(cands: list[list[dict[str, Any]]], weight: float) -> list[int]:
 
 
 # -- the initialiser ------------------------------------------------------------------------------
+def _icp_poses(tpls: list[_Template], frames: Sequence[FrameData], jobs: list[tuple[int, int, str, np.ndarray,
+               np.ndarray]], cfg: InitConfig, sig: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`rigid_icp` of every (frame, variant, name, R, t) hypothesis in ``jobs``.
+
+    The ICPs are pure NumPy and independent: the second half runs in a forked child
+    (:mod:`ahs.fit.forked`, one core each) while this process runs the first; the
+    scoring, which renders, stays here.  Measured on the 15-frame bench sequence: the
+    hypotheses' ICPs were 14.4 of the initialisation's 21.5 s."""
+    from threadpoolctl import threadpool_limits
+
+    from ahs.fit import forked
+
+    def run(part: list[tuple[int, int, str, np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [rigid_icp(tpls[v], frames[f].points, frames[f].normals, R, t, cfg.icp_iterations, sig,
+                          cfg.trim_mm * 1e-3, cfg.normal_cos, cfg.finger_weight) for f, v, _, R, t in part]
+
+    half = (len(jobs) + 1) // 2
+    child = forked.start(run, jobs[half:]) if len(jobs) > 1 else None
+    if child is None:
+        return run(jobs)
+    try:
+        with threadpool_limits(1):
+            first = run(jobs[:half])
+        try:
+            second = child.result()
+        except forked.ChildFailed:
+            second = None
+        child = None
+    finally:
+        if child is not None:
+            child.cancel()
+    return first + (run(jobs[half:]) if second is None else second)
+
+
 def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | None = None,
                return_info: bool = False) -> FitParams | tuple[FitParams, dict[str, Any]]:
     """Rigid per-frame initialisation of the hand ``model`` to ``data`` (no ground truth).
@@ -504,10 +539,12 @@ def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | 
         return {"name": name, "variant": v, "R": R, "t": t, **sc}
 
     t1 = time.perf_counter()
-    cands: list[list[dict[str, Any]]] = []
-    for fr in data.frames:
-        cands.append([refine(fr, v, f"{nm}-flex{flexes[v]:g}", R, t)
-                      for v, tp in enumerate(tpls) for nm, R, t in _hypotheses(tp, fr, cfg)])
+    jobs = [(f, v, f"{nm}-flex{flexes[v]:g}", R, t) for f, fr in enumerate(data.frames)
+            for v, tp in enumerate(tpls) for nm, R, t in _hypotheses(tp, fr, cfg)]
+    poses = _icp_poses(tpls, data.frames, jobs, cfg, sig)
+    cands: list[list[dict[str, Any]]] = [[] for _ in data.frames]
+    for (f, v, name, _, _), (R, t) in zip(jobs, poses):
+        cands[f].append({"name": name, "variant": v, "R": R, "t": t, **scorer(tpls[v], data.frames[f], R, t)})
     t_frames = time.perf_counter() - t1
     path = _viterbi(cands, cfg.temporal_weight)
     t2 = time.perf_counter()

@@ -153,3 +153,23 @@ def test_config_and_icp():
     N = tpl.N[idx] @ Rt.T
     R, t = rigid_icp(tpl, P, N, np.eye(3), np.array([0.0, 0.0, 0.5]), 30, (0.02, 0.004), 0.05, 0.0)
     assert np.degrees(rotation_angle(R, Rt)) < 0.5 and np.linalg.norm(t - tt) < 5e-4
+
+
+def test_the_hypotheses_icps_in_a_child_process_give_the_same_start(simulated):
+    """The hypotheses' rigid ICPs run half in a forked child (ahs.fit.forked); the
+    initialisation is that of one process, with BLAS on one thread in both."""
+    from threadpoolctl import threadpool_limits
+
+    from ahs.fit import forked
+
+    if forked.usable_cores() < 2:
+        pytest.skip("one usable core: no child")
+    hand, data, model, params, info, gt = simulated[0]
+    with threadpool_limits(1):
+        par, pinfo = initialise(model, data, return_info=True)
+        with forked.shared_cores():  # no child
+            ser, sinfo = initialise(model, data, return_info=True)
+    np.testing.assert_allclose(par.theta, ser.theta, rtol=0, atol=1e-12)
+    assert par.kappa[0] == ser.kappa[0]
+    assert [f["hypothesis"] for f in pinfo["frames"]] == [f["hypothesis"] for f in sinfo["frames"]]
+    assert [f["n_candidates"] for f in pinfo["frames"]] == [f["n_candidates"] for f in sinfo["frames"]]
