@@ -54,7 +54,6 @@ LM iteration in :attr:`FitOutcome.history`.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 import time
@@ -63,7 +62,6 @@ from typing import Any, Callable
 
 import igl
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from ahs.fit import energy as en
 from ahs.fit import forked
@@ -536,22 +534,14 @@ class CorrespondenceFitter:
                                           cb_b, it_b)
             return b, res_b, self._n_reprojected - n0
 
-        child = forked.start(run_b, left, it0, lambda e: None) if cfg.parallel_hypotheses else None
-        try:
-            with threadpool_limits(1) if child is not None else contextlib.nullcontext():
-                a, res_a = self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left, cb,
-                                              it0)
-            out_b = None
-            if child is not None:
-                try:
-                    out_b = child.result()
-                except forked.ChildFailed:
-                    out_b = None  # run it here, as without a second core
-                child = None
-        finally:
-            if child is not None:
-                child.cancel()
-        if out_b is None:
+        def run_a() -> tuple[en.State, Any]:
+            return self._lifted_stage(model, stage, state, pts, nrm, frame_of, keep, F, gaps, sil, left, cb, it0)
+
+        if cfg.parallel_hypotheses:
+            (a, res_a), out_b, ok = forked.side_by_side(run_a, run_b, left, it0, lambda e: None)
+        else:
+            (a, res_a), out_b, ok = run_a(), None, False
+        if not ok:
             self._fresh[:] = fresh0  # b starts where a started; it leaves the marks a left
             b, res_b, _ = run_b(left - (time.perf_counter() - t), it0 + res_a.iterations, cb)
         else:  # the child's marks were its own: a's (the same points) stand

@@ -33,7 +33,8 @@ import traceback
 from collections.abc import Iterator
 from typing import Any, Callable
 
-__all__ = ["ChildFailed", "Forked", "allow", "allowed", "disable", "shared_cores", "start", "usable_cores"]
+__all__ = ["ChildFailed", "Forked", "allow", "allowed", "disable", "shared_cores", "side_by_side", "start",
+           "usable_cores"]
 
 _ENABLED = True
 _SHARED = 0  # tasks running in :func:`shared_cores` scopes of this process
@@ -172,3 +173,31 @@ def start(fn: Callable[..., Any], *args: Any) -> Forked | None:
         return None
     w.close()
     return Forked(proc, r)
+
+
+def side_by_side(here: Callable[[], Any], there: Callable[..., Any], *args: Any) -> tuple[Any, Any, bool]:
+    """``here()`` in this process while ``there(*args)`` runs in a forked child.
+
+    Both hold BLAS to one thread while they overlap.  Returns ``(here's value,
+    there's value, True)``, or ``(here's value, None, False)`` when no child could
+    help (:func:`start` declined) or it failed: the caller then runs ``there`` itself,
+    with whatever arguments a run after ``here`` needs.  The child is stopped if
+    ``here`` raises (Ctrl-C included).
+    """
+    from threadpoolctl import threadpool_limits
+
+    child = start(there, *args)
+    if child is None:
+        return here(), None, False
+    try:
+        with threadpool_limits(1):
+            a = here()
+        try:
+            b, ok = child.result(), True
+        except ChildFailed:
+            b, ok = None, False
+        child = None
+    finally:
+        if child is not None:
+            child.cancel()
+    return a, b, ok

@@ -471,30 +471,17 @@ def _icp_poses(tpls: list[_Template], frames: Sequence[FrameData], jobs: list[tu
     (:mod:`ahs.fit.forked`, one core each) while this process runs the first; the
     scoring, which renders, stays here.  Measured on the 15-frame bench sequence: the
     hypotheses' ICPs were 14.4 of the initialisation's 21.5 s."""
-    from threadpoolctl import threadpool_limits
-
     from ahs.fit import forked
 
     def run(part: list[tuple[int, int, str, np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
         return [rigid_icp(tpls[v], frames[f].points, frames[f].normals, R, t, cfg.icp_iterations, sig,
                           cfg.trim_mm * 1e-3, cfg.normal_cos, cfg.finger_weight) for f, v, _, R, t in part]
 
-    half = (len(jobs) + 1) // 2
-    child = forked.start(run, jobs[half:]) if len(jobs) > 1 else None
-    if child is None:
+    if len(jobs) < 2:
         return run(jobs)
-    try:
-        with threadpool_limits(1):
-            first = run(jobs[:half])
-        try:
-            second = child.result()
-        except forked.ChildFailed:
-            second = None
-        child = None
-    finally:
-        if child is not None:
-            child.cancel()
-    return first + (run(jobs[half:]) if second is None else second)
+    half = (len(jobs) + 1) // 2
+    first, second, ok = forked.side_by_side(lambda: run(jobs[:half]), run, jobs[half:])
+    return first + (second if ok else run(jobs[half:]))
 
 
 def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | None = None,

@@ -78,3 +78,14 @@ def test_no_child_while_the_cores_are_shared(monkeypatch):
         with forked.shared_cores(False):  # a scope that does not share leaves it so
             assert not forked.allowed()
     assert forked.allowed()
+
+
+@needs_fork
+def test_side_by_side_runs_both_and_falls_back_when_the_child_fails(monkeypatch):
+    here_pid = os.getpid()
+    a, b, ok = forked.side_by_side(lambda: os.getpid(), _pid_and_sum, np.arange(4.0))
+    assert ok and a == here_pid and b[0] != here_pid and b[1] == 6.0
+    a, b, ok = forked.side_by_side(lambda: "here", _boom)
+    assert (a, b, ok) == ("here", None, False)
+    with forked.shared_cores():  # declined: here runs, there is left to the caller
+        assert forked.side_by_side(lambda: 1, _pid_and_sum, np.zeros(1)) == (1, None, False)
