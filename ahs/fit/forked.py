@@ -1,10 +1,10 @@
 """Run one function in a forked child process while the parent goes on with its own work.
 
 Why: the correspondence fit's first pose stage runs twice from the same start, with and
-without the silhouette term (:attr:`ahs.fit.correspondence.CorrespondenceConfig.pose_hypotheses`).
-The two LM runs are independent and each is single-threaded Python and SciPy for most
-of its time (the fitter kept one of two cores busy), so the second runs in a child
-process, one core each.
+without the silhouette term (:attr:`ahs.fit.correspondence.CorrespondenceConfig.pose_hypotheses`),
+and the initialisation refines many rigid hypotheses.  The pieces are independent and
+single-threaded Python and SciPy for most of their time (the fitter kept one of two
+cores busy), so half of them run in a child process, one core each.
 
 Fork, not spawn: the child shares the parent's model, data and caches without pickling
 them, and starts at once.  It runs only NumPy, SciPy and libigl code and leaves through
@@ -15,12 +15,12 @@ cores four ways.
 
 Where fork is unavailable (Windows), only one core is usable, the process may not have
 children (a daemonic worker, e.g. Dask's) or the work is already spread over the cores
-(:func:`shared_cores`: the study runner's workers, unless a task runs alone),
-:func:`start` returns None and
-the caller runs the work itself; when the child fails (an exception, or it died),
-:meth:`Forked.result` raises :class:`ChildFailed` and the caller may do the same.  On
-Linux the child is killed with its parent (``PR_SET_PDEATHSIG``): a fit stopped by
-``kill -9`` leaves no orphan computing on.
+(:func:`shared_cores`: the study runner's workers, unless a task runs alone), :func:`start`
+returns None and the caller runs the work itself; when the child fails (an exception, or
+it died), :meth:`Forked.result` raises :class:`ChildFailed` and the caller may do the
+same.  On Linux the child is killed with its parent (``PR_SET_PDEATHSIG``): a fit stopped
+by ``kill -9`` leaves no orphan computing on.  :func:`side_by_side` and
+:func:`split_map` wrap this for callers.
 """
 
 from __future__ import annotations
@@ -33,30 +33,17 @@ import traceback
 from collections.abc import Iterator
 from typing import Any, Callable
 
-__all__ = ["ChildFailed", "Forked", "allow", "allowed", "disable", "shared_cores", "side_by_side", "start",
+__all__ = ["ChildFailed", "Forked", "allowed", "shared_cores", "side_by_side", "split_map", "start",
            "usable_cores"]
 
-_ENABLED = True
 _SHARED = 0  # tasks running in :func:`shared_cores` scopes of this process
 _LOCK = threading.Lock()
 
 
-def allow(flag: bool) -> None:
-    """Whether :func:`start` may fork in this process from now on (False: it returns
-    None)."""
-    global _ENABLED
-    _ENABLED = bool(flag)
-
-
 def allowed() -> bool:
-    """Whether :func:`start` may fork in this process now: allowed, and no
-    :func:`shared_cores` scope is open."""
-    return _ENABLED and _SHARED == 0
-
-
-def disable() -> None:
-    """No more children from this process (``allow(False)``)."""
-    allow(False)
+    """Whether :func:`start` may fork in this process now: no :func:`shared_cores`
+    scope is open."""
+    return _SHARED == 0
 
 
 @contextlib.contextmanager
@@ -201,3 +188,16 @@ def side_by_side(here: Callable[[], Any], there: Callable[..., Any], *args: Any)
         if child is not None:
             child.cancel()
     return a, b, ok
+
+
+def split_map(fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+    """``[fn(x) for x in items]``, the second half in a forked child where one can help
+    (:func:`side_by_side`; all here otherwise)."""
+    def run(part: list[Any]) -> list[Any]:
+        return [fn(x) for x in part]
+
+    if len(items) < 2:
+        return run(items)
+    half = (len(items) + 1) // 2
+    first, second, ok = side_by_side(lambda: run(items[:half]), run, items[half:])
+    return first + (second if ok else run(items[half:]))

@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -67,6 +66,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from ahs.fit import forked
 from ahs.fit.types import FitData, FitParams, FrameData
 from ahs.model import kinematics as kin
 
@@ -463,27 +463,6 @@ def _viterbi(cands: list[list[dict[str, Any]]], weight: float) -> list[int]:
 
 
 # -- the initialiser ------------------------------------------------------------------------------
-def _icp_poses(tpls: list[_Template], frames: Sequence[FrameData], jobs: list[tuple[int, int, str, np.ndarray,
-               np.ndarray]], cfg: InitConfig, sig: tuple[float, float]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """:func:`rigid_icp` of every (frame, variant, name, R, t) hypothesis in ``jobs``.
-
-    The ICPs are pure NumPy and independent: the second half runs in a forked child
-    (:mod:`ahs.fit.forked`, one core each) while this process runs the first; the
-    scoring, which renders, stays here.  Measured on the 15-frame bench sequence: the
-    hypotheses' ICPs were 14.4 of the initialisation's 21.5 s."""
-    from ahs.fit import forked
-
-    def run(part: list[tuple[int, int, str, np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
-        return [rigid_icp(tpls[v], frames[f].points, frames[f].normals, R, t, cfg.icp_iterations, sig,
-                          cfg.trim_mm * 1e-3, cfg.normal_cos, cfg.finger_weight) for f, v, _, R, t in part]
-
-    if len(jobs) < 2:
-        return run(jobs)
-    half = (len(jobs) + 1) // 2
-    first, second, ok = forked.side_by_side(lambda: run(jobs[:half]), run, jobs[half:])
-    return first + (second if ok else run(jobs[half:]))
-
-
 def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | None = None,
                return_info: bool = False) -> FitParams | tuple[FitParams, dict[str, Any]]:
     """Rigid per-frame initialisation of the hand ``model`` to ``data`` (no ground truth).
@@ -519,19 +498,25 @@ def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | 
     t_setup = time.perf_counter() - t0
     sig = (cfg.icp_sigma_mm[0] * 1e-3, cfg.icp_sigma_mm[1] * 1e-3)
 
-    def refine(fr: FrameData, v: int, name: str, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:
-        R, t = rigid_icp(tpls[v], fr.points, fr.normals, R, t, cfg.icp_iterations, sig,
+    def icp(fr: FrameData, v: int, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return rigid_icp(tpls[v], fr.points, fr.normals, R, t, cfg.icp_iterations, sig,
                          cfg.trim_mm * 1e-3, cfg.normal_cos, cfg.finger_weight)
-        sc = scorer(tpls[v], fr, R, t)
-        return {"name": name, "variant": v, "R": R, "t": t, **sc}
+
+    def scored(fr: FrameData, v: int, name: str, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:
+        return {"name": name, "variant": v, "R": R, "t": t, **scorer(tpls[v], fr, R, t)}
+
+    def refine(fr: FrameData, v: int, name: str, R: np.ndarray, t: np.ndarray) -> dict[str, Any]:
+        return scored(fr, v, name, *icp(fr, v, R, t))
 
     t1 = time.perf_counter()
     jobs = [(f, v, f"{nm}-flex{flexes[v]:g}", R, t) for f, fr in enumerate(data.frames)
             for v, tp in enumerate(tpls) for nm, R, t in _hypotheses(tp, fr, cfg)]
-    poses = _icp_poses(tpls, data.frames, jobs, cfg, sig)
+    # The ICPs (pure NumPy: 14.4 of the 15-frame bench's 21.5 s of initialisation) are
+    # split with a forked child; the scoring renders, so it stays in this process.
+    poses = forked.split_map(lambda j: icp(data.frames[j[0]], j[1], j[3], j[4]), jobs)
     cands: list[list[dict[str, Any]]] = [[] for _ in data.frames]
     for (f, v, name, _, _), (R, t) in zip(jobs, poses):
-        cands[f].append({"name": name, "variant": v, "R": R, "t": t, **scorer(tpls[v], data.frames[f], R, t)})
+        cands[f].append(scored(data.frames[f], v, name, R, t))
     t_frames = time.perf_counter() - t1
     path = _viterbi(cands, cfg.temporal_weight)
     t2 = time.perf_counter()

@@ -62,17 +62,12 @@ def test_cancel_stops_a_running_child():
     child.cancel()  # idempotent
 
 
-def test_a_disabled_process_does_not_fork(monkeypatch):
-    monkeypatch.setattr(forked, "_ENABLED", True)
-    forked.disable()
-    assert forked.start(_pid_and_sum, np.zeros(1)) is None
-    monkeypatch.setattr(forked, "_ENABLED", True)
+def test_one_usable_core_does_not_fork(monkeypatch):
     monkeypatch.setattr(forked, "usable_cores", lambda: 1)
     assert forked.start(_pid_and_sum, np.zeros(1)) is None
 
 
-def test_no_child_while_the_cores_are_shared(monkeypatch):
-    monkeypatch.setattr(forked, "_ENABLED", True)
+def test_no_child_while_the_cores_are_shared():
     with forked.shared_cores():
         assert not forked.allowed() and forked.start(_pid_and_sum, np.zeros(1)) is None
         with forked.shared_cores(False):  # a scope that does not share leaves it so
@@ -89,3 +84,10 @@ def test_side_by_side_runs_both_and_falls_back_when_the_child_fails(monkeypatch)
     assert (a, b, ok) == ("here", None, False)
     with forked.shared_cores():  # declined: here runs, there is left to the caller
         assert forked.side_by_side(lambda: 1, _pid_and_sum, np.zeros(1)) == (1, None, False)
+
+
+@needs_fork
+def test_split_map_is_the_plain_map():
+    items = [np.arange(k, dtype=float) for k in range(7)]
+    assert forked.split_map(lambda a: float(a.sum()), items) == [float(a.sum()) for a in items]
+    assert forked.split_map(lambda a: a, []) == []
