@@ -18,7 +18,7 @@ bone lengths), so the global scale is only fitted together with the core; a stag
 may still list "kappa".
 
 Correspondences start at the closest point of the tessellated limit surface of the
-initial posed instance mesh (libigl ``point_mesh_squared_distance`` on
+initial posed instance mesh (:func:`ahs.model.nearest.closest_on_mesh` on
 :func:`ahs.model.loop.tessellate`), mapped back to (face, uv) exactly: triangle
 ``t`` of a tessellation at level ``n`` lies in face ``t // n^2`` and its corners are
 grid points of that face, so the barycentrics of the closest point give its (u, v)
@@ -60,7 +60,6 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-import igl
 import numpy as np
 
 from ahs.fit import energy as en
@@ -70,6 +69,7 @@ from ahs.fit.types import FitData, FitOutcome, FitParams
 from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
+from ahs.model import nearest
 
 __all__ = ["Stage", "CorrespondenceConfig", "CorrespondenceFitter", "closest_correspondences",
            "project_to_surface", "state_from_params", "params_from_state"]
@@ -248,23 +248,15 @@ def closest_correspondences(
         face_idx (N,) int64, uv (N, 2), squared distances (N,) to the tessellation.
     """
     n = tess.level
-    Vt = np.ascontiguousarray(tess.W @ X, dtype=np.float64)
-    tri = np.ascontiguousarray(tess.triangles, dtype=np.int64)
-    P = np.ascontiguousarray(points, dtype=np.float64)
-    d2, I, C = igl.point_mesh_squared_distance(P, Vt, tri)
-    I = np.asarray(I, dtype=np.int64).ravel()
+    Vt = np.asarray(tess.W @ X, dtype=np.float64)
+    I, bary, d2 = nearest.closest_on_mesh(points, Vt, tess.triangles, cache_key=tess)
     face = I // (n * n)
     local = loop._grid_triangles(n)[I % (n * n)]  # (N, 3) grid indices of the corners in that face
     grid = tab.triangle_grid(n) / n
-    t = tri[I]
-    bary = igl.barycentric_coordinates(
-        np.ascontiguousarray(C), np.ascontiguousarray(Vt[t[:, 0]]), np.ascontiguousarray(Vt[t[:, 1]]),
-        np.ascontiguousarray(Vt[t[:, 2]]),
-    )
     bary = np.clip(bary, 0.0, None)
     bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-300)
     uv = np.einsum("nk,nkd->nd", bary, grid[local])
-    return face.astype(np.int64), uv, np.asarray(d2).ravel()
+    return face.astype(np.int64), uv, d2
 
 
 def project_to_surface(
