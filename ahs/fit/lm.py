@@ -30,8 +30,11 @@ columns outside every block); the point unknowns follow by back-substitution.
 
 Change of variables: ``evaluate`` may return a "column_map" T (identity on the point
 columns); LM then solves for ``delta'`` with ``delta = T delta'``, Marquardt's scaling
-taken in those coordinates.  S is formed in J's own coordinates (sparser rows) and
-transformed, ``T^T S T``.  The correspondence fitter uses it to solve for instance
+taken in those coordinates.  S is formed in J's own coordinates (sparser rows); a
+direct solve forms ``T^T S T``, CG never does: it runs on ``T^T (S (T v))`` and reads
+its preconditioner's blocks from S and T (:class:`_Mapped`; on the 15-frame x
+500-point bench system the product had 9.3M non-zeros against S's 5.0M, and the
+solve went 2.96 -> 1.82 s with the same step to 2e-13).  The correspondence fitter uses it to solve for instance
 offsets instead of instance meshes (:meth:`ahs.fit.energy.Problem.column_map`).
 Measured on one shape-stage system of the 15-frame x 800-point hand problem (38k
 reduced unknowns, 4.8M non-zeros in S, 2 cores): splu > 60 s (fill from the core and
@@ -199,23 +202,101 @@ def _dense_blocks(S: sp.csr_matrix, G: np.ndarray) -> np.ndarray:
     return np.asarray(S[r, c]).reshape(g, b, b)
 
 
-def _preconditioner(S: sp.csr_matrix, spec: BlockPreconditioner) -> Callable[[np.ndarray], np.ndarray]:
-    covered = np.zeros(S.shape[0], dtype=bool)
+class _Explicit:
+    """The blocks a preconditioner needs, read from an explicit matrix A."""
+
+    def __init__(self, A: sp.spmatrix):
+        self.A = A.tocsr()
+        self.shape = self.A.shape
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        return self.A @ v
+
+    def sparse_block(self, blk: np.ndarray) -> sp.spmatrix:
+        return self.A[blk][:, blk]
+
+    def dense_blocks(self, G: np.ndarray) -> np.ndarray:
+        return _dense_blocks(self.A, G)
+
+    def diagonal(self) -> np.ndarray:
+        return self.A.diagonal()
+
+
+class _Mapped:
+    """``A' = T^T S T + diag(damp)`` without forming the product.
+
+    Forming ``T^T S T`` doubled the non-zeros of the correspondence fitter's reduced
+    matrix (4.97M -> 9.32M on the 15-frame, 500-point bench system) and cost 0.61 s
+    of a 2.96 s solve; CG needs only products, and the preconditioner only the
+    blocks of A' on its column groups.  On columns of T that are unit vectors
+    (``T e_j = e_j``: the instance offsets and the poses) A' and S agree, so the
+    dense blocks and the diagonal there are read from S; a sparse block on other
+    columns (the core) is ``T_b^T S T_b`` with ``T_b = T[:, blk]``, a product with
+    a thin matrix.
+    """
+
+    def __init__(self, S: sp.spmatrix, T: sp.spmatrix, damp: np.ndarray):
+        self.S = S.tocsr()
+        self.T = T.tocsr()
+        self.Tt = self.T.T.tocsr()
+        self.Tc = self.T.tocsc()
+        self.damp = damp
+        self.shape = (T.shape[1], T.shape[1])
+        nnz = np.diff(self.Tc.indptr)
+        unit = nnz == 1
+        j = np.flatnonzero(unit)
+        first = self.Tc.indptr[j]
+        unit[j] = (self.Tc.indices[first] == j) & (self.Tc.data[first] == 1.0)
+        self.unit = unit
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        return self.Tt @ (self.S @ (self.T @ v)) + self.damp * v
+
+    def _require_unit(self, cols: np.ndarray) -> None:
+        if not np.all(self.unit[cols]):
+            raise _NotUnit
+
+    def sparse_block(self, blk: np.ndarray) -> sp.spmatrix:
+        Tb = self.Tc[:, blk]
+        return (Tb.T @ (self.S @ Tb)).tocsr() + sp.diags(self.damp[blk])
+
+    def dense_blocks(self, G: np.ndarray) -> np.ndarray:
+        self._require_unit(G.ravel())
+        return _dense_blocks(self.S, G) + self.damp[G][:, :, None] * np.eye(G.shape[1])
+
+    def diagonal(self) -> np.ndarray:
+        d = np.full(self.shape[0], np.nan)
+        u = self.unit
+        d[u] = self.S.diagonal()[u] + self.damp[u]
+        return d
+
+
+class _NotUnit(Exception):
+    """A preconditioner block of a :class:`_Mapped` system lies on columns that T mixes."""
+
+
+def _preconditioner(S: "sp.spmatrix | _Explicit | _Mapped", spec: BlockPreconditioner
+                    ) -> Callable[[np.ndarray], np.ndarray]:
+    src = S if isinstance(S, (_Explicit, _Mapped)) else _Explicit(S)
+    n = src.shape[0]
+    covered = np.zeros(n, dtype=bool)
     facs = []
     for blk in spec.sparse:
         covered[blk] = True
-        facs.append(_splu(S[blk][:, blk]))
+        facs.append(_splu(src.sparse_block(blk)))
     invs = []
     for G in spec.dense:
         covered[G.ravel()] = True
-        B = _dense_blocks(S, G)
+        B = src.dense_blocks(G)
         # A damped normal-matrix block is SPD; pinv guards a (numerically) singular one.
         try:
             invs.append(np.linalg.inv(B))
         except np.linalg.LinAlgError:
             invs.append(np.linalg.pinv(B))
     rest = np.flatnonzero(~covered)
-    drest = S.diagonal()[rest]
+    drest = src.diagonal()[rest]
+    if not np.all(np.isfinite(drest)):
+        raise _NotUnit
 
     def prec(v: np.ndarray) -> np.ndarray:
         out = np.empty_like(v)
@@ -236,12 +317,36 @@ def _as_spec(blocks: "list[np.ndarray] | BlockPreconditioner | None") -> BlockPr
 
 
 def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig,
-               blocks: "list[np.ndarray] | BlockPreconditioner | None" = None) -> np.ndarray:
+               blocks: "list[np.ndarray] | BlockPreconditioner | None" = None,
+               column_map: sp.spmatrix | None = None, damp: np.ndarray | None = None) -> np.ndarray:
+    """Solve ``A x = b`` with ``A = S + diag(damp)``, or with a ``column_map`` T,
+    ``A = T^T S T + diag(damp)`` (formed only where a direct solve needs it)."""
+    n = S.shape[0] if column_map is None else column_map.shape[1]
+    damp = np.zeros(n) if damp is None else damp
     solver = cfg.linear_solver
     if solver == "auto":
-        solver = "splu" if S.shape[0] <= cfg.auto_direct_max else "cg"
+        solver = "splu" if n <= cfg.auto_direct_max else "cg"
+    if solver == "cg" and column_map is not None:
+        spec = _as_spec(blocks)
+        op = _Mapped(S, column_map, damp)
+        try:
+            prec = _preconditioner(op, spec) if spec is not None else None
+        except _NotUnit:  # T mixes a preconditioner block's columns: form A' after all
+            prec = None
+        if spec is None or prec is not None:
+            if prec is None:
+                d = np.asarray((column_map.T @ S @ column_map).diagonal()) + damp
+
+                def prec(v):
+                    return v / d
+            A = spla.LinearOperator((n, n), matvec=op.matvec, dtype=np.float64)
+            Minv = spla.LinearOperator((n, n), matvec=prec, dtype=np.float64)
+            x, info = spla.cg(A, b, rtol=cfg.cg_rtol, maxiter=cfg.cg_maxiter, M=Minv)
+            return x
+    if column_map is not None:
+        S = (column_map.T @ S @ column_map).tocsr()
+    S = (S + sp.diags(damp)).tocsr()
     if solver == "cg":
-        S = S.tocsr()
         spec = _as_spec(blocks)
         if spec is not None:
             prec = _preconditioner(S, spec)
@@ -253,7 +358,6 @@ def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig,
         Minv = spla.LinearOperator(S.shape, matvec=prec)
         x, info = spla.cg(S, b, rtol=cfg.cg_rtol, maxiter=cfg.cg_maxiter, M=Minv)
         return x
-    n = S.shape[0]
     if n <= cfg.dense_max and S.nnz >= cfg.dense_fill * n * n:
         try:
             c = sla.cho_factor(S.toarray(), overwrite_a=True, check_finite=False)
@@ -304,10 +408,7 @@ def solve_damped(
     n = J.shape[1]
     npb = n_point_blocks * block
     if npb == 0:
-        A = (J.T @ J).tocsr()
-        if column_map is not None:
-            A = (column_map.T @ A @ column_map).tocsr()
-        return _solve_sym(A + sp.diags(mu * D), -g, cfg, precond_blocks)
+        return _solve_sym((J.T @ J).tocsr(), -g, cfg, precond_blocks, column_map, mu * D)
     n1 = n - npb
     T1 = None
     if column_map is not None:
@@ -339,9 +440,8 @@ def solve_damped(
     y = np.einsum("pki,pij,pj->pk", T, Ki, g2)
     By = J1p.T @ y.ravel()
     if T1 is not None:
-        S = (T1.T @ S @ T1).tocsr()
         By = T1.T @ By
-    d1 = _solve_sym(S + sp.diags(mu * D[:n1]), -g1 + By, cfg, precond_blocks)
+    d1 = _solve_sym(S, -g1 + By, cfg, precond_blocks, T1, mu * D[:n1])
     z = (J1p @ (d1 if T1 is None else T1 @ d1)).reshape(N, k)
     d2 = np.einsum("pij,pj->pi", Ki, -g2 - np.einsum("pki,pk->pi", T, z))
     return np.concatenate([d1, d2.ravel()])

@@ -97,6 +97,38 @@ def test_the_block_preconditioner_is_the_inverse_of_its_blocks(rng):
     np.testing.assert_allclose(prec(v), Minv @ v, rtol=1e-10)
 
 
+def _mixing_map(n: int, core: np.ndarray, copies: list[np.ndarray]) -> sp.csr_matrix:
+    """T = I except that each column ``core[j]`` also has a 1 in rows ``copy[j]``
+    (the correspondence fitter's core -> instance map, in miniature)."""
+    rows = [np.arange(n)] + copies
+    cols = [np.arange(n)] + [core] * len(copies)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    return sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+
+
+def test_the_preconditioner_of_the_mapped_system_is_that_of_the_formed_matrix(rng):
+    n = 24
+    A = rng.standard_normal((60, n))
+    S = sp.csr_matrix(A.T @ A)
+    T = _mixing_map(n, np.arange(4), [np.arange(8, 12), np.arange(12, 16)])
+    damp = rng.uniform(0.1, 1.0, n)
+    spec = lm.BlockPreconditioner(sparse=(np.arange(6),),  # the mixed "core" columns and two more
+                                  dense=(np.arange(8, 20).reshape(4, 3), np.array([[6, 7]])))
+    formed = (T.T @ S @ T + sp.diags(damp)).tocsr()
+    mapped = lm._Mapped(S, T, damp)
+    v = rng.standard_normal(n)
+    np.testing.assert_allclose(mapped.matvec(v), formed @ v, rtol=1e-12)
+    np.testing.assert_allclose(lm._preconditioner(mapped, spec)(v), lm._preconditioner(formed, spec)(v), rtol=1e-10)
+    # A dense block on columns that T mixes cannot be read from S: the solve forms T^T S T.
+    bad = lm.BlockPreconditioner(dense=(np.array([[0, 1], [2, 3]]),))
+    with pytest.raises(lm._NotUnit):
+        lm._preconditioner(mapped, bad)
+    cfg = lm.LMConfig(linear_solver="cg", cg_rtol=1e-13, cg_maxiter=1000)
+    ref = np.linalg.solve(formed.toarray(), v)
+    for s_ in (spec, bad, None):
+        np.testing.assert_allclose(lm._solve_sym(S, v, cfg, s_, T, damp), ref, rtol=1e-8, atol=1e-10)
+
+
 def test_the_damping_floor_holds_after_good_steps():
     # A linear problem: every step is perfect (rho = 1), so Nielsen's rule divides mu by 3 each time.
     A = sp.csr_matrix(np.array([[2.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
