@@ -260,19 +260,38 @@ def closest_correspondences(
 
 
 def project_to_surface(
-    patches: loop.Patches, X: np.ndarray, points: np.ndarray, face_idx: np.ndarray, uv: np.ndarray, steps: int = 3
-) -> tuple[np.ndarray, np.ndarray]:
-    """Refine correspondences towards the closest limit-surface points (Gauss-Newton on uv + walk)."""
+    patches: loop.Patches, X: np.ndarray, points: np.ndarray, face_idx: np.ndarray, uv: np.ndarray, steps: int = 3,
+    coef: np.ndarray | None = None, surface: bool = False,
+):
+    """Refine correspondences towards the closest limit-surface points (Gauss-Newton on uv + walk).
+
+    Each step moves a point by the tangent-plane projection of its residual and keeps
+    the move where it brings the surface point closer.
+
+    Args:
+        patches, X: the surface (control vertices (M, 3)); points (N, 3).
+        face_idx (N,), uv (N, 2): the start.
+        coef: :func:`ahs.model.loop.patch_coefficients` of X, if the caller has them.
+        surface: also return the :class:`ahs.model.loop.SurfacePoints` at the result.
+
+    Returns:
+        face_idx (N,), uv (N, 2) [, SurfacePoints].
+    """
+    coef = loop.patch_coefficients(patches, X) if coef is None else coef
     fi, u = np.asarray(face_idx), np.asarray(uv)
+    s = loop.evaluate_coefficients(patches, fi, u, coef)
     for _ in range(int(steps)):
-        s = loop.evaluate(patches, fi, u, X)
         d = loop.tangent_to_uv(s.du, s.dv, points - s.positions)
         fi2, u2 = loop.walk(patches, fi, u, d)
-        s2 = loop.evaluate(patches, fi2, u2, X)
+        s2 = loop.evaluate_coefficients(patches, fi2, u2, coef)
         better = np.sum((points - s2.positions) ** 2, 1) < np.sum((points - s.positions) ** 2, 1)
         fi = np.where(better, fi2, fi)
         u = np.where(better[:, None], u2, u)
-    return fi, u
+        b = better[:, None]
+        s = loop.SurfacePoints(*(np.where(b, x2, x1) for x1, x2 in
+                                 ((s.positions, s2.positions), (s.du, s2.du), (s.dv, s2.dv),
+                                  (s.normals, s2.normals))))
+    return (fi, u, s) if surface else (fi, u)
 
 
 # --------------------------------------------------------------------------- #
@@ -462,13 +481,15 @@ class CorrespondenceFitter:
                     continue
                 X = kin.pose_vertices(model.skeleton, model.template.weights, state.instance_mesh(f),
                                       state.theta[f], state.kappa).points
-                E_old, e2 = point_energy(loop.evaluate(model.patches, fi[idx], uv[idx], X), idx)
+                coef = loop.patch_coefficients(model.patches, X)
+                E_old, e2 = point_energy(loop.evaluate_coefficients(model.patches, fi[idx], uv[idx], coef), idx)
                 bad = idx[e2 > thr]
                 if len(bad) == 0:
                     continue
                 a, b, _ = closest_correspondences(model.patches, tess, X, pts[bad])
-                a, b = project_to_surface(model.patches, X, pts[bad], a, b, cfg.projection_steps)
-                E_new, _ = point_energy(loop.evaluate(model.patches, a, b, X), bad)
+                a, b, S_new = project_to_surface(model.patches, X, pts[bad], a, b, cfg.projection_steps,
+                                                 coef=coef, surface=True)
+                E_new, _ = point_energy(S_new, bad)
                 better = E_new < E_old[e2 > thr]
                 fi[bad[better]] = a[better]
                 uv[bad[better]] = b[better]

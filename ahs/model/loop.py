@@ -403,12 +403,25 @@ def evaluate(patches: Patches, face_idx: NDArray, uv: NDArray, V: NDArray) -> Su
     SurfacePoints with (N, D) positions, du, dv and normals; each equal to
     ``basis_matrix(...) @ V`` up to rounding.
     """
-    fi, u = _check_points(patches, face_idx, uv)
+    return evaluate_coefficients(patches, face_idx, uv, patch_coefficients(patches, V))
+
+
+def patch_coefficients(patches: Patches, V: NDArray) -> FloatArray:
+    """(F, 15, D) monomial coefficients of every patch for control vertices V (M, D).
+
+    The part of :func:`evaluate` that does not depend on the points (a third of a
+    500-point call on the hand): callers that evaluate one surface many times (the
+    closest-point projection) compute it once and use :func:`evaluate_coefficients`.
+    """
     v = _check_vertices(patches, V)
-    d = v.shape[1]
-    # Per-face polynomial coefficients first (F x 15 x D, cheap), then one
-    # small gather and a batched (3 x 15) @ (15 x D) product per point.
-    coef = np.asarray(patches.monomial_matrix @ v).reshape(patches.n_faces, 15, d)
+    return np.asarray(patches.monomial_matrix @ v).reshape(patches.n_faces, 15, v.shape[1])
+
+
+def evaluate_coefficients(patches: Patches, face_idx: NDArray, uv: NDArray, coef: FloatArray) -> SurfacePoints:
+    """:func:`evaluate` from :func:`patch_coefficients` (the same values)."""
+    fi, u = _check_points(patches, face_idx, uv)
+    d = coef.shape[2]
+    # One small gather and a batched (3 x 15) @ (15 x D) product per point.
     out = _tab.monomials_with_derivatives(u) @ coef[fi]  # (N, 3, D)
     pos, du, dv = (np.ascontiguousarray(out[:, k]) for k in range(3))
     normals = _unit(np.cross(du, dv)) if d == 3 else np.zeros_like(du)

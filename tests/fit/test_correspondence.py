@@ -119,8 +119,10 @@ def test_closest_correspondences_map_back(hand, rng):
     fi, uv, d2 = closest_correspondences(hand.patches, tess, X, P)
     s = loop.evaluate(hand.patches, fi, uv, X)
     assert np.abs(np.linalg.norm(P - s.positions, axis=1) - np.sqrt(d2)).max() < 3e-4
-    fi, uv = project_to_surface(hand.patches, X, P, fi, uv, 4)
+    fi, uv, s_end = project_to_surface(hand.patches, X, P, fi, uv, 4, surface=True)
     s = loop.evaluate(hand.patches, fi, uv, X)
+    for a, b in ((s_end.positions, s.positions), (s_end.du, s.du), (s_end.dv, s.dv), (s_end.normals, s.normals)):
+        np.testing.assert_array_equal(a, b)  # the surface it carried is the one at its result
     dist = np.linalg.norm(P - s.positions, axis=1)
     assert np.median(np.abs(dist - 0.002)) < 1e-5
     # ... and the residual is along the surface normal (first-order optimality).
