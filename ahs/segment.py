@@ -67,7 +67,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -319,10 +319,14 @@ def params_for(base: SegmentParams, overrides: dict[str, Any], path: str | Path)
         raise InputError(str(exc), path) from None
 
 
-def segment_frames(seq: Sequence, params: SegmentParams | None = None
+def segment_frames(seq: Sequence, params: SegmentParams | None = None,
+                   mapper: Callable[[Callable[[int], Any], list[int]], list[Any]] | None = None,
                    ) -> tuple[np.ndarray, list[RegionInfo | None], dict[str, str]]:
     """Segment every frame of ``seq`` (with ``SEQ/segment.json`` overrides applied),
     going on past frames without a hand.
+
+    ``mapper(fn, indices)`` runs the per-frame work (frames are independent), e.g.
+    :func:`ahs.fit.forked.split_map`; by default one after the other.
 
     Returns:
         masks (N, H, W) bool (empty for a frame without a hand), the
@@ -339,16 +343,24 @@ def segment_frames(seq: Sequence, params: SegmentParams | None = None
         raise InputError(f"'frames' names stems that are not in the sequence: {unknown[:5]}",
                          sidecar)
     p_all = params_for(base, glob_o, sidecar)
+    ps = [params_for(p_all, per_frame[stem], sidecar) if stem in per_frame else p_all for stem in seq.stems]
+
+    def one(i: int) -> tuple[np.ndarray | None, RegionInfo | None, str | None]:
+        try:
+            m, info = segment_frame(seq.depth(i), seq.intrinsics, ps[i], seq.frame_path(i))
+            return m, info, None
+        except InputError as exc:  # segment_frame's only InputError: no hand found
+            return None, None, str(exc).removeprefix(f"{exc.path}: ")
+
+    run = mapper or (lambda fn, items: [fn(x) for x in items])
     masks = np.zeros((len(seq),) + seq.raw.shape[1:], dtype=bool)
     infos: list[RegionInfo | None] = []
     failed: dict[str, str] = {}
-    for i, stem in enumerate(seq.stems):
-        p = params_for(p_all, per_frame[stem], sidecar) if stem in per_frame else p_all
-        try:
-            masks[i], info = segment_frame(seq.depth(i), seq.intrinsics, p, seq.frame_path(i))
-        except InputError as exc:  # segment_frame's only InputError: no hand found
-            failed[stem] = str(exc).removeprefix(f"{exc.path}: ")
-            info = None
+    for i, (m, info, why) in enumerate(run(one, list(range(len(seq))))):
+        if why is None:
+            masks[i] = m
+        else:
+            failed[seq.stems[i]] = why
         infos.append(info)
     return masks, infos, failed
 

@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ahs.errors import InputError
+from ahs.fit import forked
 from ahs.fit.types import FitData, FrameData
 from ahs.io.sequence import Sequence, natural_sorted, read_sequence
 from ahs.sensor.camera import normals_from_depth, points_from_depth
@@ -174,7 +175,7 @@ def _segment(seq: Sequence) -> tuple[np.ndarray, dict[str, str]]:
     and are listed (stem -> why)."""
     from ahs import segment as seg
 
-    masks, _, failed = seg.segment_frames(seq)
+    masks, _, failed = seg.segment_frames(seq, mapper=forked.split_map)
     return masks, failed
 
 
@@ -257,14 +258,14 @@ def prepare_data(
         m_all, failed = _segment(seq)
     else:
         m_all = m_all[idx]
-    kept: list[FrameData] = []
     # Why each left-out frame was left out, by stem; the reader's skipped frames
     # (no usable depth) were warned about there, the others are below.
     skipped: dict[str, str] = dict(seq.skipped)
-    for i, stem in enumerate(seq.stems):
-        if stem in failed:
-            skipped[stem] = "segmentation: " + failed[stem]
-            continue
+
+    def one(i: int) -> FrameData | str:
+        """Frame i's data, or why it is left out (frames are independent: half of
+        them go to a forked child, :func:`ahs.fit.forked.split_map`)."""
+        stem = seq.stems[i]
         depth = seq.depth(i)
         mask = m_all[i] & (depth > 0)
         mask &= ~flying_pixels(depth, mask)
@@ -272,20 +273,29 @@ def prepare_data(
         nrm_img, ok = _normals_at(depth, intr, ij, max_normal_angle_deg)
         n_ok = int(ok.sum())
         if n_ok < min_points:
-            skipped[stem] = (f"degenerate: {len(all_pts)} hand points, {n_ok} with a valid "
-                             f"normal (< {min_points})")
-            continue
+            return (f"degenerate: {len(all_pts)} hand points, {n_ok} with a valid "
+                    f"normal (< {min_points})")
         cand = np.flatnonzero(ok)
         sel = cand[voxel_subsample(all_pts[cand], n_points, np.random.default_rng([seed, i]))]
-        nrm = nrm_img[sel]
-        kept.append(FrameData(
+        return FrameData(
             stem=stem,
             points=np.ascontiguousarray(all_pts[sel]),
-            normals=np.ascontiguousarray(nrm),
+            normals=np.ascontiguousarray(nrm_img[sel]),
             all_points=all_pts,
             mask=m_all[i].copy(),
             depth=depth,
-        ))
+        )
+
+    for stem in seq.stems:
+        if stem in failed:
+            skipped[stem] = "segmentation: " + failed[stem]
+    todo = [i for i, stem in enumerate(seq.stems) if stem not in failed]
+    kept: list[FrameData] = []
+    for i, fr in zip(todo, forked.split_map(one, todo)):
+        if isinstance(fr, str):
+            skipped[seq.stems[i]] = fr
+        else:
+            kept.append(fr)
     order = natural_sorted(list(skipped))
     if not kept:
         # One error and no warnings before it: the whole sequence is unusable.
