@@ -185,9 +185,14 @@ def compute_metrics(model: Any, params: FitParams, data: FitData, level: int = S
 
 
 def truth_metrics(model: Any, params: FitParams, data: FitData, seq_path: str | Path | None = None,
-                  level: int = SURFACE_LEVEL, surfaces: list[Mesh] | None = None) -> dict[str, Any] | None:
+                  level: int = SURFACE_LEVEL, surfaces: list[Mesh] | None = None,
+                  outside_share: bool = True) -> dict[str, Any] | None:
     """Metrics against the sequence's ground truth (:func:`ahs.fit.metrics.gt_metrics`,
-    best effort), or None when the sequence has no ``gt/``."""
+    best effort), or None when the sequence has no ``gt/``.
+
+    ``outside_share=False`` leaves out ``true_outside_share`` (:func:`true_outside_share`:
+    it renders, and it is the same for every fit of the data), for a caller that
+    computes it once."""
     from ahs.fit import metrics as M
 
     src = Path(seq_path if seq_path is not None else data.source) if (seq_path or data.source) else None
@@ -200,7 +205,8 @@ def truth_metrics(model: Any, params: FitParams, data: FitData, seq_path: str | 
     out = M.gt_metrics(surfaces, (heads.points, tails.points), src, data.stems, rest=rest,
                        bone_names=model.template.bone_names, frame=_hand_frame(model, heads.points),
                        template=template_rest_model(model, level))
-    out["true_outside_share"] = true_outside_share(data, src)
+    if outside_share:
+        out["true_outside_share"] = true_outside_share(data, src)
     return out
 
 

@@ -219,32 +219,50 @@ def _evaluate(model: Any, data: Any, seq_path: Path, params: Any, stage_params: 
     for ``result.json``'s ``"nulls"``), never a lost fit."""
     import warnings
 
-    from ahs.fit.result import truth_metrics
+    from ahs.fit import forked
+    from ahs.fit.result import true_outside_share, truth_metrics
 
     changes: dict[tuple[str, ...], Any] = {}
     reasons: dict[tuple[str, ...], str] = {}
     if not (seq_path / "gt").is_dir():
         return changes, reasons
 
-    def one(where: tuple[str, ...], p: Any) -> None:
-        try:
-            changes[where] = g = truth_metrics(model, p, data, seq_path)
-            for k, why in ((g or {}).get("unavailable") or {}).items():
-                reasons[where + (k,)] = why
-        except Exception as exc:  # noqa: BLE001 - evaluation never costs the result
-            why = " ".join(f"{type(exc).__name__}: {exc}".split())
-            warnings.warn(f"{seq_path / 'gt'}: evaluation against ground truth failed ({why}); "
-                          "metrics.gt is null", stacklevel=3)
-            changes[where], reasons[where] = None, f"evaluation against {seq_path / 'gt'} failed: {why}"
+    def failed(where: tuple[str, ...], why: str) -> None:
+        warnings.warn(f"{seq_path / 'gt'}: evaluation against ground truth failed ({why}); "
+                      "metrics.gt is null", stacklevel=4)
+        changes[where], reasons[where] = None, f"evaluation against {seq_path / 'gt'} failed: {why}"
 
-    one(("metrics", "gt"), params)
+    def why_of(exc: BaseException) -> str:
+        return " ".join(f"{type(exc).__name__}: {exc}".split())
+
+    def evaluate(p: Any) -> tuple[dict[str, Any] | None, str | None]:
+        # NumPy and libigl only (no rendering), so it may run in a forked child.
+        try:
+            return truth_metrics(model, p, data, seq_path, outside_share=False), None
+        except Exception as exc:  # noqa: BLE001 - evaluation never costs the result
+            return None, why_of(exc)
+
+    todo = [(("metrics", "gt"), params)]
+    todo += [(("metrics", "stages", name, "metrics", "gt"), p) for name, p in stage_params.items()]
+    try:
+        share, share_why = true_outside_share(data, seq_path), None
+    except Exception as exc:  # noqa: BLE001
+        share, share_why = None, why_of(exc)
+    # The evaluations of the stages of ``both`` are independent: side by side.
+    for (where, _), (g, why) in zip(todo, forked.split_map(evaluate, [p for _, p in todo])):
+        if why is not None or (g is not None and share_why is not None):
+            failed(where, why if why is not None else share_why)
+            continue
+        changes[where] = g
+        if g is not None:
+            g["true_outside_share"] = share
+        for k, why_k in ((g or {}).get("unavailable") or {}).items():
+            reasons[where + (k,)] = why_k
     if staged:
         w = ("metrics", "stages", "render", "metrics", "gt")
         changes[w] = changes[("metrics", "gt")]
         if ("metrics", "gt") in reasons:
             reasons[w] = reasons[("metrics", "gt")]
-    for name, p in stage_params.items():
-        one(("metrics", "stages", name, "metrics", "gt"), p)
     return changes, reasons
 
 
