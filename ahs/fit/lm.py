@@ -73,7 +73,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["LMConfig", "LMResult", "levenberg_marquardt", "solve_damped", "solve_damped_operator",
+__all__ = ["LMConfig", "LMResult", "column_norms2", "levenberg_marquardt", "solve_damped", "solve_damped_operator",
            "print_progress"]
 
 
@@ -472,6 +472,34 @@ def solve_damped_operator(J: spla.LinearOperator, g: np.ndarray, mu: float, D: n
     return x
 
 
+def column_norms2(J: sp.spmatrix, T: sp.spmatrix | None = None) -> np.ndarray:
+    """(n,) squared column norms of ``J`` (R, n), or of ``J T`` with a column map T (n, n').
+
+    Columns of T that are unit vectors (``T e_j = e_j``) keep J's own column norm; only
+    the others are multiplied out (``J T[:, mixed]``, a thin product).  Forming all of
+    ``J T`` for Marquardt's scaling took 0.36 s per LM iteration of the bench's shape
+    stage (J: 4.7M non-zeros).
+    """
+    J = J.tocsr()
+    n = J.shape[1]
+    own = np.bincount(J.indices, weights=J.data * J.data, minlength=n)
+    if T is None:
+        return own
+    Tc = T.tocsc()
+    cnt = np.diff(Tc.indptr)
+    unit = cnt == 1
+    j = np.flatnonzero(unit)
+    first = Tc.indptr[j]
+    unit[j] = (Tc.indices[first] == j) & (Tc.data[first] == 1.0)
+    out = np.zeros(T.shape[1])
+    out[unit] = own[unit]
+    mixed = np.flatnonzero(~unit)
+    if len(mixed):
+        Jm = (J @ Tc[:, mixed]).tocsr()
+        out[mixed] = np.bincount(Jm.indices, weights=Jm.data * Jm.data, minlength=len(mixed))
+    return out
+
+
 def levenberg_marquardt(
     evaluate: Callable[[Any, bool], dict],
     retract: Callable[[Any, np.ndarray], Any],
@@ -550,8 +578,7 @@ def levenberg_marquardt(
         if matrix_free:
             D = np.asarray(ev["jtj_diag"], dtype=np.float64).copy()
         else:
-            Jw = J if Tm is None else (J @ Tm).tocsr()
-            D = np.asarray(Jw.multiply(Jw).sum(axis=0)).ravel()
+            D = column_norms2(J, Tm)
         D = np.maximum(D, 1e-12 * max(D.max(initial=0.0), 1e-300))
         try:
             if matrix_free:

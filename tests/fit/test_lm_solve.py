@@ -129,6 +129,17 @@ def test_the_preconditioner_of_the_mapped_system_is_that_of_the_formed_matrix(rn
         np.testing.assert_allclose(lm._solve_sym(S, v, cfg, s_, T, damp), ref, rtol=1e-8, atol=1e-10)
 
 
+def test_column_norms_of_a_mapped_jacobian_are_those_of_the_product(rng):
+    J = sp.random(80, 24, density=0.3, random_state=np.random.RandomState(3), format="csr")
+    T = _mixing_map(24, np.arange(4), [np.arange(8, 12), np.arange(12, 16)])
+    JT = (J @ T).toarray()
+    np.testing.assert_allclose(lm.column_norms2(J, T), np.sum(JT ** 2, axis=0), rtol=1e-13)
+    np.testing.assert_allclose(lm.column_norms2(J), np.sum(J.toarray() ** 2, axis=0), rtol=1e-13)
+    # a unit column that is not in place (T e_1 = e_2) counts as mixed
+    P = sp.identity(24, format="csr")[:, [0, 2, 1] + list(range(3, 24))]
+    np.testing.assert_allclose(lm.column_norms2(J, P), np.sum((J @ P).toarray() ** 2, axis=0), rtol=1e-13)
+
+
 def test_the_damping_floor_holds_after_good_steps():
     # A linear problem: every step is perfect (rho = 1), so Nielsen's rule divides mu by 3 each time.
     A = sp.csr_matrix(np.array([[2.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
