@@ -103,8 +103,24 @@ def write_ply(
         byte_order="<",
         comments=[comment] if comment else [],
     )
+    # plyfile's header, then the same bytes plyfile writes, from NumPy: its writer
+    # packs list properties row by row in Python (130 ms for a fit's 50k-face surface,
+    # 17 of them per fit folder).  The face rows are (uchar 3, int32 x 3[, colour]).
+    packed = [("n", "u1"), ("vertex_indices", "<i4", (3,))]
+    if fcols is not None:
+        packed += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    frows = np.empty(len(f), dtype=np.dtype(packed, align=False))
+    frows["n"] = 3
+    frows["vertex_indices"] = face["vertex_indices"]
+    if fcols is not None:
+        for k in ("red", "green", "blue"):
+            frows[k] = face[k]
+    vbytes = vert.astype(vert.dtype.newbyteorder("<"), copy=False).tobytes()
     with atomic_path(path) as tmp:
-        ply.write(str(tmp))
+        with open(tmp, "wb") as fh:
+            fh.write(ply.header.encode("ascii") + b"\n")
+            fh.write(vbytes)
+            fh.write(frows.tobytes())
 
 
 #: The face-list properties read as fixed-length (3) arrays when every face is a triangle.

@@ -103,3 +103,34 @@ def test_faces_other_than_binary_triangles(tmp_path, kind):
     else:
         with pytest.raises(InputError, match=str(p.name)):
             read_ply(p)
+
+
+@pytest.mark.parametrize("kw", ["plain", "colours", "scalars", "face_colours"])
+def test_written_bytes_are_those_plyfile_writes(tmp_path, rng, kw):
+    """write_ply packs the data itself (plyfile's writer is slow on face lists): the file
+    must be byte for byte what plyfile writes for the same elements."""
+    from plyfile import PlyData, PlyElement
+
+    V = rng.normal(size=(40, 3))
+    F = rng.integers(0, 40, (70, 3))
+    col = rng.integers(0, 256, (40, 3)).astype(np.uint8) if kw == "colours" else None
+    sc = {"quality": rng.normal(size=40)} if kw == "scalars" else None
+    fcol = rng.integers(0, 256, (70, 3)).astype(np.uint8) if kw == "face_colours" else None
+    write_ply(tmp_path / "a.ply", V, F, colors=col, scalars=sc, comment="rest pose", face_colors=fcol)
+    fields = [("x", "f8"), ("y", "f8"), ("z", "f8")]
+    fields += [(c, "u1") for c in ("red", "green", "blue")] if col is not None else []
+    fields += [("quality", "f4")] if sc is not None else []
+    vert = np.empty(40, dtype=fields)
+    vert["x"], vert["y"], vert["z"] = V.T
+    if col is not None:
+        vert["red"], vert["green"], vert["blue"] = col.T
+    if sc is not None:
+        vert["quality"] = sc["quality"]
+    ff = [("vertex_indices", "i4", (3,))] + ([(c, "u1") for c in ("red", "green", "blue")] if fcol is not None else [])
+    face = np.empty(70, dtype=ff)
+    face["vertex_indices"] = F
+    if fcol is not None:
+        face["red"], face["green"], face["blue"] = fcol.T
+    PlyData([PlyElement.describe(vert, "vertex"), PlyElement.describe(face, "face")], text=False,
+            byte_order="<", comments=["rest pose"]).write(str(tmp_path / "b.ply"))
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
