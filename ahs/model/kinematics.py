@@ -326,6 +326,24 @@ def rest_chain(skel: Skeleton, kappa: np.ndarray, jacobian: bool = True):
     return C0, dC0b
 
 
+_REST_CACHE: list = [None]  # (skeleton, beta, with_jac, (C0, dC0b)) of the last call
+
+
+def _rest_chain_cached(skel: Skeleton, beta: np.ndarray, with_jac: bool):
+    """``C_b(0, beta)`` and its bone-length derivatives, kept for the last (skeleton,
+    beta): the fitters pose every frame of a sequence at one shape, and this chain
+    (with derivatives) was 2 of the 9 ms of posing a frame with derivatives."""
+    c = _REST_CACHE[0]
+    if c is not None and c[0] is skel and (c[2] or not with_jac) and np.array_equal(c[1], beta):
+        return c[3][0], (c[3][1] if with_jac else None)
+    C0, _, dC0b = _chain(skel, np.zeros((skel.n_bones - 1, 3)), beta, with_jac)
+    for a in (C0, dC0b):
+        if a is not None:
+            a.setflags(write=False)
+    _REST_CACHE[0] = (skel, np.array(beta, dtype=np.float64), with_jac, (C0, dC0b))
+    return C0, dC0b
+
+
 def _skinning(skel: Skeleton, theta, kappa, with_jac: bool, rest=None):
     """Skinning transforms ``M_b = G_b(theta,kappa) G_b(0,kappa)^-1`` (B, 3, 4) + Jacobians.
 
@@ -336,7 +354,7 @@ def _skinning(skel: Skeleton, theta, kappa, with_jac: bool, rest=None):
     rg, tg, phi, s, beta = _split(skel, theta, kappa)
     C, dCp, dCb = _chain(skel, phi, beta, with_jac)
     if rest is None or (with_jac and rest[1] is None):
-        C0, _, dC0b = _chain(skel, np.zeros_like(phi), beta, with_jac)
+        C0, dC0b = _rest_chain_cached(skel, beta, with_jac)
     else:
         C0, dC0b = rest
     C0inv = np.linalg.inv(C0)

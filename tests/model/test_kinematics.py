@@ -122,6 +122,23 @@ def test_pose_jacobians_match_finite_differences(rng):
     assert np.allclose(moved - res.points, np.einsum("nij,nj->ni", res.d_vertices, dv), atol=1e-12)
 
 
+def test_the_rest_chain_cache_never_serves_another_shape_or_skeleton(rng):
+    """Posing reuses the rest chain of the last (skeleton, bone lengths); interleaved
+    calls with other lengths, another skeleton and with or without derivatives must
+    match the transforms computed from an explicit rest chain."""
+    a, b = random_skeleton(rng), random_skeleton(rng)
+    B = a.n_bones
+    theta, k1 = random_params(rng, B)
+    k2 = k1.copy()
+    k2[3] *= 1.1
+    for skel, kappa, jac in [(a, k1, True), (a, k2, True), (b, k2, True), (a, k2, False), (a, k2, True),
+                             (a, k1, False), (a, k1, True), (b, k1, True)]:
+        got = K.skinning_transforms(skel, theta, kappa, jac)
+        ref = K.skinning_transforms(skel, theta, kappa, jac, rest=K.rest_chain(skel, kappa, jac))
+        for x, y in zip(got, ref):
+            assert (x is None and y is None) or np.array_equal(x, y)
+
+
 def test_retarget_identity_and_jacobian(rng):
     skel = random_skeleton(rng)
     B = skel.n_bones
