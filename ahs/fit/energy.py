@@ -710,7 +710,6 @@ class Problem:
         data_r = np.zeros((N, 3))
         norm_r = np.zeros((N, 3))
         rot_out: dict[str, Any] = {}
-        sd, sn = np.sqrt(cfg.lambda_data), np.sqrt(cfg.lambda_norm)
         e3 = np.arange(3)
         pt_cols: list[np.ndarray] = []
         pt_vals: list[np.ndarray] = []
@@ -720,69 +719,25 @@ class Problem:
         m2d_rows: list[np.ndarray] = []
         m2d_cols: list[np.ndarray] = []
         m2d_vals: list[np.ndarray] = []
-        for f in range(self.F):
-            idx = self.frame_slices[f]
-            use_m2d = sil is not None and bool(sil.usable[f])
-            if len(idx) == 0 and not use_m2d:
+        frames = [f for f in range(self.F)
+                  if len(self.frame_slices[f]) or (sil is not None and bool(sil.usable[f]))]
+
+        results = [self._frame_terms(f, state, basis, jacobian) for f in frames]
+        for res in results:
+            f, idx = res["frame"], res["idx"]
+            if res["m2d_r"] is not None:
+                m2d_r[f] = res["m2d_r"]
+                m2d_rows.extend(res["m2d"][0])
+                m2d_cols.extend(res["m2d"][1])
+                m2d_vals.extend(res["m2d"][2])
+            if res["data"] is None:
                 continue
-            Vf = state.instance_mesh(f)
-            posed = kin.pose_vertices(em.skeleton, em.weights, Vf, state.theta[f], state.kappa, jacobian)
-            X = posed.points
-            if use_m2d:
-                self._m2d_frame(f, posed, state, jacobian, m2d_r, m2d_rows, m2d_cols, m2d_vals)
-            if len(idx) == 0:
-                continue
-            b = SurfaceBasis(*(None if a is None else a[idx]
-                               for a in (getattr(basis, fl.name) for fl in dataclasses.fields(basis))))
-            cols = b.cols
-            Xc = X[cols]  # (n, K, 3)
-            S = np.einsum("nk,nkd->nd", b.w, Xc)
-            Su = np.einsum("nk,nkd->nd", b.wu, Xc)
-            Sv = np.einsum("nk,nkd->nd", b.wv, Xc)
-            e = L * (self.points[idx] - S)
-            s = np.sum(e * e, axis=1)
-            rho, g, dg = robust_kernel(s, cfg.sigma_x, cfg.kernel)
-            data_r[idx] = sd * g[:, None] * e
-            # Row blocks per point: 3 data rows, 3 normal rows -> d/dX (n, R, K, 3), d/duv (n, R, 2).
-            Mrob = sd * robust_jacobian(g, dg, e)
-            JX_d = -L * Mrob[:, :, None, :] * b.w[:, None, :, None]  # (n,3,K,3)
-            Juv_d = -L * np.einsum("nrc,ncj->nrj", Mrob, np.stack([Su, Sv], axis=2))
-            use_n = cfg.lambda_norm > 0
-            if use_n:
-                c = np.cross(Su, Sv)
-                cn = np.maximum(np.linalg.norm(c, axis=1), 1e-300)
-                Nrm = c / cn[:, None]
-                norm_r[idx] = sn * (self.normals[idx] - Nrm)
-                if jacobian:
-                    Pn = (np.eye(3) - Nrm[:, :, None] * Nrm[:, None, :]) / cn[:, None, None]
-                    Suu = np.einsum("nk,nkd->nd", b.wuu, Xc)
-                    Suv = np.einsum("nk,nkd->nd", b.wuv, Xc)
-                    Svv = np.einsum("nk,nkd->nd", b.wvv, Xc)
-                    dcu = np.cross(Suu, Sv) + np.cross(Su, Suv)
-                    dcv = np.cross(Suv, Sv) + np.cross(Su, Svv)
-                    Juv_n = -sn * np.einsum("nrc,ncj->nrj", Pn, np.stack([dcu, dcv], axis=2))
-                    Gu = -Pn @ kin.skew(Sv)
-                    Gv = Pn @ kin.skew(Su)
-                    JX_n = -sn * (Gu[:, :, None, :] * b.wu[:, None, :, None] + Gv[:, :, None, :] * b.wv[:, None, :, None])
-            if not jacobian:
-                continue
-            if use_n:
-                JX = np.concatenate([JX_d, JX_n], axis=1)  # (n, 6, K, 3)
-                Juv = np.concatenate([Juv_d, Juv_n], axis=1)
-            else:
-                JX, Juv = JX_d, Juv_d
-            # Fixed-width rows: [V (3K) | theta (P) | kappa (S) | uv (2)], columns distinct
-            # within a row (the padded support vertices are distinct, with zero weight).
-            bc, bv = self._surface_columns(f, posed, cols, JX)
-            ucols = self._col("corr", 2 * idx[:, None] + np.arange(2))  # (n, 2)
-            if ucols is not None:
-                bc.append(ucols)
-                bv.append(Juv)
-            if bc:
-                cc = np.concatenate(bc, axis=1)  # (n, W)
-                vv = np.concatenate(bv, axis=2)  # (n, R, W)
-                pt_cols.append(cc)
-                pt_vals.append(vv)
+            data_r[idx] = res["data"]
+            if res["normals"] is not None:
+                norm_r[idx] = res["normals"]
+            if res["cols"] is not None:
+                pt_cols.append(res["cols"])
+                pt_vals.append(res["vals"])
         rs["data"] = data_r.ravel()
         rs["normals"] = norm_r.ravel() if cfg.lambda_norm > 0 else np.zeros(0)
         rs["m2d"] = m2d_r.ravel()
@@ -880,6 +835,81 @@ class Problem:
             out["point_rows"] = np.concatenate(pr, axis=1)
         return out
 
+    def _frame_terms(self, f: int, state: State, basis: SurfaceBasis, jacobian: bool) -> dict[str, Any]:
+        """Frame f's rows: its points' data and normal residuals, its silhouette rows,
+        and (with ``jacobian``) the fixed-width Jacobian rows of its points.  Pure: it
+        returns them.  Measured: computing two thirds of the frames in a forked child
+        while this process did the rest and the shape terms made a shape-stage Jacobian
+        slower (0.84 against 0.73 s): the rows are 62 MB to send back (the padded
+        supports' zeros are dropped only at assembly), and the child computed a frame
+        in 39 ms against 23 ms here."""
+        cfg, em, L = self.cfg, self.em, self.cfg.length_unit
+        sd, sn = np.sqrt(cfg.lambda_data), np.sqrt(cfg.lambda_norm)
+        sil = self.silhouettes
+        idx = self.frame_slices[f]
+        out: dict[str, Any] = {"frame": f, "idx": idx, "m2d_r": None, "m2d": None, "data": None,
+                               "normals": None, "cols": None, "vals": None}
+        Vf = state.instance_mesh(f)
+        posed = kin.pose_vertices(em.skeleton, em.weights, Vf, state.theta[f], state.kappa, jacobian)
+        X = posed.points
+        if sil is not None and bool(sil.usable[f]):
+            r_f = np.zeros((len(em.m2d_w), 2))
+            lists: tuple[list, list, list] = ([], [], [])
+            self._m2d_frame(f, posed, state, jacobian, r_f, *lists)
+            out["m2d_r"], out["m2d"] = r_f, lists
+        if len(idx) == 0:
+            return out
+        b = SurfaceBasis(*(None if a is None else a[idx]
+                           for a in (getattr(basis, fl.name) for fl in dataclasses.fields(basis))))
+        cols = b.cols
+        Xc = X[cols]  # (n, K, 3)
+        S = np.einsum("nk,nkd->nd", b.w, Xc)
+        Su = np.einsum("nk,nkd->nd", b.wu, Xc)
+        Sv = np.einsum("nk,nkd->nd", b.wv, Xc)
+        e = L * (self.points[idx] - S)
+        s = np.sum(e * e, axis=1)
+        rho, g, dg = robust_kernel(s, cfg.sigma_x, cfg.kernel)
+        out["data"] = sd * g[:, None] * e
+        # Row blocks per point: 3 data rows, 3 normal rows -> d/dX (n, R, K, 3), d/duv (n, R, 2).
+        Mrob = sd * robust_jacobian(g, dg, e)
+        JX_d = -L * Mrob[:, :, None, :] * b.w[:, None, :, None]  # (n,3,K,3)
+        Juv_d = -L * np.einsum("nrc,ncj->nrj", Mrob, np.stack([Su, Sv], axis=2))
+        use_n = cfg.lambda_norm > 0
+        if use_n:
+            c = np.cross(Su, Sv)
+            cn = np.maximum(np.linalg.norm(c, axis=1), 1e-300)
+            Nrm = c / cn[:, None]
+            out["normals"] = sn * (self.normals[idx] - Nrm)
+            if jacobian:
+                Pn = (np.eye(3) - Nrm[:, :, None] * Nrm[:, None, :]) / cn[:, None, None]
+                Suu = np.einsum("nk,nkd->nd", b.wuu, Xc)
+                Suv = np.einsum("nk,nkd->nd", b.wuv, Xc)
+                Svv = np.einsum("nk,nkd->nd", b.wvv, Xc)
+                dcu = np.cross(Suu, Sv) + np.cross(Su, Suv)
+                dcv = np.cross(Suv, Sv) + np.cross(Su, Svv)
+                Juv_n = -sn * np.einsum("nrc,ncj->nrj", Pn, np.stack([dcu, dcv], axis=2))
+                Gu = -Pn @ kin.skew(Sv)
+                Gv = Pn @ kin.skew(Su)
+                JX_n = -sn * (Gu[:, :, None, :] * b.wu[:, None, :, None] + Gv[:, :, None, :] * b.wv[:, None, :, None])
+        if not jacobian:
+            return out
+        if use_n:
+            JX = np.concatenate([JX_d, JX_n], axis=1)  # (n, 6, K, 3)
+            Juv = np.concatenate([Juv_d, Juv_n], axis=1)
+        else:
+            JX, Juv = JX_d, Juv_d
+        # Fixed-width rows: [V (3K) | theta (P) | kappa (S) | uv (2)], columns distinct
+        # within a row (the padded support vertices are distinct, with zero weight).
+        bc, bv = self._surface_columns(f, posed, cols, JX)
+        ucols = self._col("corr", 2 * idx[:, None] + np.arange(2))  # (n, 2)
+        if ucols is not None:
+            bc.append(ucols)
+            bv.append(Juv)
+        if bc:
+            out["cols"] = np.concatenate(bc, axis=1)  # (n, W)
+            out["vals"] = np.concatenate(bv, axis=2)  # (n, R, W)
+        return out
+
     def _surface_columns(self, f: int, posed: Any, cols: np.ndarray, JX: np.ndarray) -> tuple[list, list]:
         """Chain rows that depend on surface points of frame f through the skinning.
 
@@ -911,6 +941,7 @@ class Problem:
 
     def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
                    rows: list, cols_out: list, vals: list) -> None:
+        # r_out: (n_samples, 2), frame f's rows of the residual.
         """Model-to-data rows of frame f: for every surface sample that projects outside
         the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
         centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
@@ -948,9 +979,9 @@ class Problem:
         if sig > 0:
             _, g, dg = robust_kernel(np.sum(e * e, axis=1), sig, "cauchy")
             sg, sdg = sig * g, sig * dg
-            r_out[f, k] = w * sg[:, None] * e
+            r_out[k] = w * sg[:, None] * e
         else:
-            r_out[f, k] = w * e
+            r_out[k] = w * e
         if not jacobian:
             return
         zk, xk = zs[k], x[k]

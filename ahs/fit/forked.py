@@ -121,9 +121,11 @@ def _die_with_parent() -> None:
 def _child(conn: Any, fn: Callable[..., Any], args: tuple[Any, ...], parent: int) -> None:
     from threadpoolctl import threadpool_limits
 
+    global _SHARED
     _die_with_parent()
     if os.getppid() != parent:  # the parent died before the line above took effect
         os._exit(1)
+    _SHARED += 1  # this child has one core: nothing it runs forks again
 
     try:
         with threadpool_limits(1):
@@ -165,7 +167,9 @@ def start(fn: Callable[..., Any], *args: Any) -> Forked | None:
 def side_by_side(here: Callable[[], Any], there: Callable[..., Any], *args: Any) -> tuple[Any, Any, bool]:
     """``here()`` in this process while ``there(*args)`` runs in a forked child.
 
-    Both hold BLAS to one thread while they overlap.  Returns ``(here's value,
+    Both hold BLAS to one thread while they overlap, and neither forks again (each
+    has one core; a :class:`ahs.fit.energy.Problem` evaluated inside one of the pose
+    stage's two runs does not split its frames).  Returns ``(here's value,
     there's value, True)``, or ``(here's value, None, False)`` when no child could
     help (:func:`start` declined) or it failed: the caller then runs ``there`` itself,
     with whatever arguments a run after ``here`` needs.  The child is stopped if
@@ -177,7 +181,7 @@ def side_by_side(here: Callable[[], Any], there: Callable[..., Any], *args: Any)
     if child is None:
         return here(), None, False
     try:
-        with threadpool_limits(1):
+        with threadpool_limits(1), shared_cores():  # here() has one core: no nested fork
             a = here()
         try:
             b, ok = child.result(), True

@@ -468,3 +468,4 @@ def test_the_point_rows_of_the_jacobian_store_no_explicit_zeros(hand, rng):
     r_minus = prob.evaluate(prob.retract(st, -d), False)["r"]
     fd = (r_plus - r_minus)[rows] / 2.0
     np.testing.assert_allclose(sub @ d, fd, rtol=1e-4, atol=1e-9 * np.abs(fd).max() + 1e-12)
+

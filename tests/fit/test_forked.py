@@ -91,3 +91,19 @@ def test_split_map_is_the_plain_map():
     items = [np.arange(k, dtype=float) for k in range(7)]
     assert forked.split_map(lambda a: float(a.sum()), items) == [float(a.sum()) for a in items]
     assert forked.split_map(lambda a: a, []) == []
+
+
+def _allowed_in_child(_: object) -> bool:
+    return forked.allowed()
+
+
+@needs_fork
+def test_neither_side_of_a_side_by_side_run_forks_again():
+    """Each side has one core: a side_by_side (or split_map) inside either runs in one
+    process, and the cores are free again afterwards."""
+    a, b, ok = forked.side_by_side(forked.allowed, _allowed_in_child, None)
+    assert ok and a is False and b is False
+    inner, _, inner_ok = forked.side_by_side(lambda: forked.side_by_side(lambda: 1, _pid_and_sum, np.zeros(1)),
+                                             _pid_and_sum, np.zeros(1))
+    assert inner == (1, None, False)
+    assert forked.allowed()
