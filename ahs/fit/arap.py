@@ -85,8 +85,22 @@ def fit_rotations(spokes: Spokes, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """
     ex = X[spokes.i] - X[spokes.j]
     ey = Y[spokes.i] - Y[spokes.j]
-    S = np.zeros((spokes.n_vertices, 3, 3))
-    np.add.at(S, spokes.i, ey[:, :, None] * ex[:, None, :])  # sum ey ex^T
+    return _rotations(spokes, ex, ey)
+
+
+def _rotations(spokes: Spokes, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+    outer = ey[:, :, None] * ex[:, None, :]  # (E, 3, 3): ey ex^T per spoke
+    M = spokes.n_vertices
+    i = spokes.i
+    counts = np.bincount(i, minlength=M)
+    if len(i) and np.all(counts > 0) and np.all(i[1:] >= i[:-1]):
+        # Spokes grouped by vertex (spokes_from_faces sorts them): one segmented sum,
+        # several times faster than the unbuffered np.add.at.
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        S = np.add.reduceat(outer, starts, axis=0)
+    else:
+        S = np.zeros((M, 3, 3))
+        np.add.at(S, i, outer)
     U, _, Vt = np.linalg.svd(S)
     R = np.einsum("mji,mkj->mik", Vt, U)  # V U^T
     neg = np.linalg.det(R) < 0
@@ -110,28 +124,30 @@ def arap_residuals(
     Returns:
         r: (E, 3) in the units of X and Y; R: (M, 3, 3) the rotations used.
     """
-    if R is None:
-        R = fit_rotations(spokes, X, Y)
     ex = X[spokes.i] - X[spokes.j]
     ey = Y[spokes.i] - Y[spokes.j]
+    if R is None:
+        R = _rotations(spokes, ex, ey)
     r = ex - np.einsum("eab,eb->ea", R[spokes.i], ey)
     return r, R
 
 
-def arap_jacobians(spokes: Spokes, R: np.ndarray) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+def arap_jacobians(spokes: Spokes, R: np.ndarray) -> tuple[sp.coo_matrix, sp.coo_matrix]:
     """Jacobians of the flattened residuals (3E,) with respect to X and Y, R fixed.
 
     Returns:
-        J_X: csr (3E, 3M) with ``+I`` at vertex i and ``-I`` at vertex j of each spoke;
-        J_Y: csr (3E, 3M) with ``-R_i`` at vertex i and ``+R_i`` at vertex j.
+        J_X: coo (3E, 3M) with ``+I`` at vertex i and ``-I`` at vertex j of each spoke;
+        J_Y: coo (3E, 3M) with ``-R_i`` at vertex i and ``+R_i`` at vertex j.
     """
     E, M = spokes.n, spokes.n_vertices
     a = np.arange(3)
+    # COO with no duplicate entries (i != j on a spoke): callers add the entries to a
+    # larger matrix, so sorting them into csr here was wasted (a third of the call).
     rows = (3 * np.arange(E)[:, None] + a).ravel()
     cx_i = (3 * spokes.i[:, None] + a).ravel()
     cx_j = (3 * spokes.j[:, None] + a).ravel()
     ones = np.ones(3 * E)
-    JX = sp.csr_matrix(
+    JX = sp.coo_matrix(
         (np.concatenate([ones, -ones]), (np.concatenate([rows, rows]), np.concatenate([cx_i, cx_j]))),
         shape=(3 * E, 3 * M),
     )
@@ -139,7 +155,7 @@ def arap_jacobians(spokes: Spokes, R: np.ndarray) -> tuple[sp.csr_matrix, sp.csr
     r3 = np.broadcast_to((3 * np.arange(E)[:, None, None] + a[:, None]), (E, 3, 3)).ravel()
     ci = np.broadcast_to(3 * spokes.i[:, None, None] + a[None, None, :], (E, 3, 3)).ravel()
     cj = np.broadcast_to(3 * spokes.j[:, None, None] + a[None, None, :], (E, 3, 3)).ravel()
-    JY = sp.csr_matrix(
+    JY = sp.coo_matrix(
         (np.concatenate([-Ri.ravel(), Ri.ravel()]), (np.concatenate([r3, r3]), np.concatenate([ci, cj]))),
         shape=(3 * E, 3 * M),
     )
