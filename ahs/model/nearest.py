@@ -143,10 +143,10 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, triangles: np.ndarray, k:
     d2, bary = closest_point_triangles(P[:, None, :], V[t[..., 0]], V[t[..., 1]], V[t[..., 2]])
     # Ties are common (a point closest to a vertex or an edge is as close to every
     # triangle around it) and rounding decides them; so that the same surface point
-    # gets the same triangle whatever the last bits of the input, the lowest-numbered
-    # triangle within a relative 1e-11 of the least squared distance is taken.
+    # gets the same triangle whatever the last bits of the input, the first candidate
+    # (nearest vertex first, its triangles in order) within a relative 1e-11 of the
+    # least squared distance is taken.
     dmin = d2.min(axis=1, keepdims=True)
-    tied = d2 <= dmin * (1.0 + 1e-11) + 1e-300
-    best = np.argmin(np.where(tied, cand, np.iinfo(np.int64).max), axis=1)
+    best = np.argmax(d2 <= dmin * (1.0 + 1e-11) + 1e-300, axis=1)
     rows = np.arange(len(P))
     return cand[rows, best], bary[rows, best], d2[rows, best]

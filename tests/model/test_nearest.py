@@ -90,13 +90,16 @@ def test_no_points():
     assert ti.shape == (0,) and bary.shape == (0, 3) and d2.shape == (0,)
 
 
-def test_ties_go_to_the_lowest_numbered_triangle_whatever_the_rounding(rng):
+def test_ties_go_to_the_same_triangle_whatever_the_rounding(rng):
     """A point over a vertex is equally close to every triangle around it: the answer
     must not depend on the last bits of the input (two runs that differ by rounding
     elsewhere must pick the same triangle)."""
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]])
     tri = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
     P = np.array([[0.0, 0.0, 0.3]])
-    for eps in (0.0, 1e-17, -1e-17, 3e-16):
+    picks = set()
+    for eps in (0.0, 1e-17, -1e-17, 3e-16, -2e-16):
         ti, _, d2 = nearest.closest_on_mesh(P + eps, V + eps * rng.standard_normal(V.shape), tri, k=5)
-        assert ti[0] == 0 and d2[0] == pytest.approx(0.09)
+        picks.add(int(ti[0]))
+        assert d2[0] == pytest.approx(0.09)
+    assert len(picks) == 1
