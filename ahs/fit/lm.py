@@ -222,6 +222,15 @@ class _Explicit:
         return self.A.diagonal()
 
 
+def _unit_columns(Tc: sp.csc_matrix) -> np.ndarray:
+    """(n',) bool: the columns of a column map that are unit vectors in place, ``T e_j = e_j``."""
+    unit = np.diff(Tc.indptr) == 1
+    j = np.flatnonzero(unit)
+    first = Tc.indptr[j]
+    unit[j] = (Tc.indices[first] == j) & (Tc.data[first] == 1.0)
+    return unit
+
+
 class _Mapped:
     """``A' = T^T S T + diag(damp)`` without forming the product.
 
@@ -242,12 +251,7 @@ class _Mapped:
         self.Tc = self.T.tocsc()
         self.damp = damp
         self.shape = (T.shape[1], T.shape[1])
-        nnz = np.diff(self.Tc.indptr)
-        unit = nnz == 1
-        j = np.flatnonzero(unit)
-        first = self.Tc.indptr[j]
-        unit[j] = (self.Tc.indices[first] == j) & (self.Tc.data[first] == 1.0)
-        self.unit = unit
+        self.unit = _unit_columns(self.Tc)
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
         return self.Tt @ (self.S @ (self.T @ v)) + self.damp * v
@@ -486,11 +490,7 @@ def column_norms2(J: sp.spmatrix, T: sp.spmatrix | None = None) -> np.ndarray:
     if T is None:
         return own
     Tc = T.tocsc()
-    cnt = np.diff(Tc.indptr)
-    unit = cnt == 1
-    j = np.flatnonzero(unit)
-    first = Tc.indptr[j]
-    unit[j] = (Tc.indices[first] == j) & (Tc.data[first] == 1.0)
+    unit = _unit_columns(Tc)
     out = np.zeros(T.shape[1])
     out[unit] = own[unit]
     mixed = np.flatnonzero(~unit)

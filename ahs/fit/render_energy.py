@@ -90,10 +90,11 @@ from ahs.fit import energy as en
 from ahs.fit.data import flying_pixels
 from ahs.fit.types import FitData, FitParams
 from ahs.model import kinematics as kin
+from ahs.model import nearest
 from ahs.sensor.camera import Intrinsics, ray_directions
 
 __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem", "RENDER_TERMS",
-           "padded_rows", "triangle_supports", "closest_points"]
+           "padded_rows", "triangle_supports"]
 
 #: The render-and-compare data terms, in row order (priors follow, as in :data:`ahs.fit.energy.TERMS`).
 RENDER_TERMS = ("depth", "points", "silhouette")
@@ -482,7 +483,7 @@ class RenderProblem:
         self.sup_cols, self.sup_w = _supports(model.handedness, cfg.level, self.W, self.tess.triangles,
                                               getattr(model, "surface_kind", "loop"))
         self.Wb = np.asarray(self.W @ np.asarray(model.template.weights, dtype=np.float64))  # (T, B)
-        self.vert_tris = _vertex_triangles(self.tess.triangles, self.W.shape[0])
+        self.vert_tris = nearest.vertex_triangles(self.tess.triangles, self.W.shape[0])
         st = state_from_params(init, np.zeros(0, np.int64), np.zeros((0, 2)), True, model)
         self.rest_delta = st.inst - st.core[None]  # (F, M, 3), held fixed
         self.targets = frame_targets(data, cfg)
@@ -682,7 +683,9 @@ class RenderProblem:
         obs = self._observed_index(f)
         miss = obs[~rendered[obs]]
         pts = tg.points.reshape(-1, 3)[miss]
-        _, I, bary = closest_points(pts, q, self.tess.triangles, self.vert_tris)
+        # The triangles around the nearest vertex (k=1): the render tessellation is
+        # fine against the distances of the points the rendering misses.
+        I, bary, _ = nearest.closest_on_mesh(pts, q, self.tess.triangles, k=1, adjacency=self.vert_tris)
         # Model over observed background (or over something far behind it).
         over = ~both
         zr = vj.depth
@@ -932,97 +935,3 @@ def _supports(hand: str, level: int, W: sp.spmatrix, triangles: np.ndarray, surf
         return _supports_cached(hand, level, surface)
     except Exception:  # noqa: BLE001 - a model not from load_hand: compute directly
         return triangle_supports(W, triangles)
-
-
-def _vertex_triangles(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(V, D) triangles around each vertex, padded with the vertex's first triangle."""
-    tri = np.asarray(triangles, dtype=np.int64)
-    v = tri.ravel()
-    t = np.repeat(np.arange(len(tri)), 3)
-    order = np.argsort(v, kind="stable")
-    v, t = v[order], t[order]
-    counts = np.bincount(v, minlength=n_vertices)
-    D = int(counts.max(initial=1))
-    out = np.zeros((n_vertices, D), dtype=np.int64)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(len(v)) - np.repeat(start, counts)
-    out[v, slot] = t
-    first = out[:, :1]
-    mask = np.arange(D)[None, :] >= counts[:, None]
-    return np.where(mask, first, out)
-
-
-def closest_points(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
-                   vert_tris: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest points on a fine triangle mesh: the triangles around the nearest vertex.
-
-    Exact whenever the closest point lies on a triangle incident to the nearest
-    vertex (always, for points near a mesh much finer than their distance to it;
-    tests compare with libigl's exact AABB query).  Costs a k-d tree on the vertices
-    instead of an AABB tree on the triangles (the mesh moves every evaluation).
-
-    Returns:
-        squared distances (n,), triangle ids (n,), barycentrics (n, 3).
-    """
-    from scipy.spatial import cKDTree
-
-    pts = np.asarray(points, dtype=np.float64)
-    if len(pts) == 0:
-        return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3))
-    _, nv = cKDTree(vertices, balanced_tree=False, compact_nodes=False).query(pts, k=1)
-    cand = vert_tris[nv]  # (n, D)
-    n, D = cand.shape
-    P = np.repeat(pts, D, axis=0)
-    T = vertices[triangles[cand.ravel()]]  # (n D, 3, 3)
-    C, bary = _closest_on_triangles(P, T)
-    d2 = np.sum((C - P) ** 2, axis=1).reshape(n, D)
-    best = np.argmin(d2, axis=1)
-    idx = np.arange(n) * D + best
-    return d2[np.arange(n), best], cand[np.arange(n), best], bary[idx]
-
-
-def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closest point to p (n, 3) on triangles (n, 3, 3), with its barycentrics (Ericson 2005, 5.1.5)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.sum(ab * ap, 1)
-    d2 = np.sum(ac * ap, 1)
-    bp = p - b
-    d3 = np.sum(ab * bp, 1)
-    d4 = np.sum(ac * bp, 1)
-    cp = p - c
-    d5 = np.sum(ab * cp, 1)
-    d6 = np.sum(ac * cp, 1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    n = len(p)
-    bary = np.zeros((n, 3))
-    done = np.zeros(n, bool)
-
-    def put(mask, w):
-        nonlocal done
-        m = mask & ~done
-        bary[m] = w[m] if w.ndim == 2 else w
-        done |= m
-
-    eps = 1e-300
-    one = np.ones(n)
-    zero = np.zeros(n)
-    put((d1 <= 0) & (d2 <= 0), np.stack([one, zero, zero], 1))
-    put((d3 >= 0) & (d4 <= d3), np.stack([zero, one, zero], 1))
-    v_ab = d1 / np.where(np.abs(d1 - d3) > eps, d1 - d3, eps)
-    put((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - v_ab, v_ab, zero], 1))
-    put((d6 >= 0) & (d5 <= d6), np.stack([zero, zero, one], 1))
-    w_ac = d2 / np.where(np.abs(d2 - d6) > eps, d2 - d6, eps)
-    put((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - w_ac, zero, w_ac], 1))
-    den_bc = (d4 - d3) + (d5 - d6)
-    w_bc = (d4 - d3) / np.where(np.abs(den_bc) > eps, den_bc, eps)
-    put((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), np.stack([zero, 1 - w_bc, w_bc], 1))
-    den = va + vb + vc
-    den = np.where(np.abs(den) > eps, den, eps)
-    v = vb / den
-    w = vc / den
-    put(np.ones(n, bool), np.stack([1 - v - w, v, w], 1))
-    C = np.einsum("nk,nkd->nd", bary, tri)
-    return C, bary

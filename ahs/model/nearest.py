@@ -15,7 +15,9 @@ which holds for points near a fine, even tessellation (the closest point of a
 triangle whose corners are all farther than the point's ``k`` nearest vertices lies
 in its interior, far from every corner).  Callers refine on the limit surface
 anyway (:func:`ahs.fit.correspondence.project_to_surface`); the test suite checks
-agreement with libigl on posed hands with noise and outliers.
+agreement with libigl on posed hands with noise and outliers.  The render energy uses it
+with ``k=1`` for the observed points its rendering misses
+(:class:`ahs.fit.render_energy.RenderProblem`).
 """
 
 from __future__ import annotations
@@ -114,7 +116,8 @@ def _adjacency(key: object, triangles: np.ndarray, n_vertices: int) -> np.ndarra
 
 
 def closest_on_mesh(points: np.ndarray, V: np.ndarray, triangles: np.ndarray, k: int = 3,
-                    cache_key: object | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    cache_key: object | None = None, adjacency: np.ndarray | None = None,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest triangle and point of a mesh for every point (see the module docstring).
 
     Args:
@@ -122,6 +125,7 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, triangles: np.ndarray, k:
         k: nearest vertices whose incident triangles are searched.
         cache_key: an object that owns ``triangles`` (e.g. the tessellation), under
             which the vertex-triangle adjacency is kept while it lives.
+        adjacency: :func:`vertex_triangles` of the mesh, if the caller keeps it.
 
     Returns:
         triangle index (N,) int64, barycentrics (N, 3), squared distances (N,).
@@ -131,8 +135,12 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, triangles: np.ndarray, k:
     tri = np.asarray(triangles, dtype=np.int64)
     if len(P) == 0:
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
-    adj = (_adjacency(cache_key, tri, len(V)) if cache_key is not None
-           else vertex_triangles(tri, len(V)))
+    if adjacency is not None:
+        adj = np.asarray(adjacency, dtype=np.int64)
+    elif cache_key is not None:
+        adj = _adjacency(cache_key, tri, len(V))
+    else:
+        adj = vertex_triangles(tri, len(V))
     k = max(1, min(int(k), len(V)))
     # An unbalanced tree without compacted nodes builds in 1.9 ms against 3.9 ms for
     # the defaults on the hand's 12354 vertices, and queries as fast.

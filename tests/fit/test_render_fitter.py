@@ -12,7 +12,7 @@ import pytest
 from ahs.config import from_dict, to_dict
 from ahs.fit.data import prepare_data
 from ahs.fit.render import RenderConfig, RenderFitter
-from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, closest_points, triangle_supports
+from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, triangle_supports
 from ahs.fit.metrics import true_params
 from ahs.fit.types import FitParams
 from ahs.model.hand import load_hand
@@ -83,15 +83,17 @@ def test_a_tiny_motion_keeps_the_bvh_and_the_depth_is_still_exact(sim):
     assert np.allclose(kept.depth[ik][same], fresh.depth[jf][same], atol=2e-6)
 
 
-def test_closest_points_agree_with_libigl(sim, rng):
+def test_closest_points_around_the_nearest_vertex_agree_with_libigl(sim, rng):
+    """The render energy's closest points (k=1 nearest vertex, on its tessellation at
+    level 3) for points 3 mm off a posed fitted hand."""
+    from ahs.model import nearest
+
     _, model, data, truth = sim
     q = _posed(model, truth, 0)
     tris = model.tessellation(3).triangles
-    from ahs.fit.render_energy import _vertex_triangles
-
-    vt = _vertex_triangles(tris, len(q))
+    vt = nearest.vertex_triangles(tris, len(q))
     pts = q[rng.choice(len(q), 300)] + rng.normal(0, 0.003, (300, 3))
-    d2, tri, bary = closest_points(pts, q, tris, vt)
+    tri, bary, d2 = nearest.closest_on_mesh(pts, q, tris, k=1, adjacency=vt)
     d2_igl, _, _ = igl.point_mesh_squared_distance(pts, q, tris.astype(np.int64))
     assert np.allclose(np.sqrt(d2), np.sqrt(d2_igl), atol=1e-9)
     c = np.einsum("nk,nkd->nd", bary, q[tris[tri]])
