@@ -209,17 +209,14 @@ class _Explicit:
         self.A = A.tocsr()
         self.shape = self.A.shape
 
-    def matvec(self, v: np.ndarray) -> np.ndarray:
-        return self.A @ v
-
     def sparse_block(self, blk: np.ndarray) -> sp.spmatrix:
         return self.A[blk][:, blk]
 
     def dense_blocks(self, G: np.ndarray) -> np.ndarray:
         return _dense_blocks(self.A, G)
 
-    def diagonal(self) -> np.ndarray:
-        return self.A.diagonal()
+    def diagonal(self, idx: np.ndarray) -> np.ndarray:
+        return self.A.diagonal()[idx]
 
 
 def _unit_columns(Tc: sp.csc_matrix) -> np.ndarray:
@@ -239,9 +236,9 @@ class _Mapped:
     of a 2.96 s solve; CG needs only products, and the preconditioner only the
     blocks of A' on its column groups.  On columns of T that are unit vectors
     (``T e_j = e_j``: the instance offsets and the poses) A' and S agree, so the
-    dense blocks and the diagonal there are read from S; a sparse block on other
-    columns (the core) is ``T_b^T S T_b`` with ``T_b = T[:, blk]``, a product with
-    a thin matrix.
+    dense blocks and the diagonal there are read from S; a sparse block or diagonal
+    entries on other columns (the core) come from ``T_b^T S T_b`` with
+    ``T_b = T[:, cols]``, a product with a thin matrix.
     """
 
     def __init__(self, S: sp.spmatrix, T: sp.spmatrix, damp: np.ndarray):
@@ -268,10 +265,15 @@ class _Mapped:
         self._require_unit(G.ravel())
         return _dense_blocks(self.S, G) + self.damp[G][:, :, None] * np.eye(G.shape[1])
 
-    def diagonal(self) -> np.ndarray:
-        d = np.full(self.shape[0], np.nan)
-        u = self.unit
-        d[u] = self.S.diagonal()[u] + self.damp[u]
+    def diagonal(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        d = self.damp[idx].copy()
+        u = self.unit[idx]
+        d[u] += self.S.diagonal()[idx[u]]
+        mixed = idx[~u]
+        if len(mixed):
+            Tm = self.Tc[:, mixed]
+            d[~u] += np.asarray((self.S @ Tm).multiply(Tm).sum(axis=0)).ravel()
         return d
 
 
@@ -298,9 +300,7 @@ def _preconditioner(S: "sp.spmatrix | _Explicit | _Mapped", spec: BlockPrecondit
         except np.linalg.LinAlgError:
             invs.append(np.linalg.pinv(B))
     rest = np.flatnonzero(~covered)
-    drest = src.diagonal()[rest]
-    if not np.all(np.isfinite(drest)):
-        raise _NotUnit
+    drest = src.diagonal(rest)
 
     def prec(v: np.ndarray) -> np.ndarray:
         out = np.empty_like(v)
@@ -331,18 +331,13 @@ def _solve_sym(S: sp.spmatrix, b: np.ndarray, cfg: LMConfig,
     if solver == "auto":
         solver = "splu" if n <= cfg.auto_direct_max else "cg"
     if solver == "cg" and column_map is not None:
-        spec = _as_spec(blocks)
+        spec = _as_spec(blocks) or BlockPreconditioner()  # no blocks: Jacobi
         op = _Mapped(S, column_map, damp)
         try:
-            prec = _preconditioner(op, spec) if spec is not None else None
-        except _NotUnit:  # T mixes a preconditioner block's columns: form A' after all
+            prec = _preconditioner(op, spec)
+        except _NotUnit:  # T mixes a dense block's columns: form A' after all
             prec = None
-        if spec is None or prec is not None:
-            if prec is None:
-                d = np.asarray((column_map.T @ S @ column_map).diagonal()) + damp
-
-                def prec(v):
-                    return v / d
+        if prec is not None:
             A = spla.LinearOperator((n, n), matvec=op.matvec, dtype=np.float64)
             Minv = spla.LinearOperator((n, n), matvec=prec, dtype=np.float64)
             x, info = spla.cg(A, b, rtol=cfg.cg_rtol, maxiter=cfg.cg_maxiter, M=Minv)
