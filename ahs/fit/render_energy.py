@@ -31,8 +31,7 @@ points      ``H & ~R`` (the rendering misses observed hand): the observed 3D poi
             cm, the same robust kernel, not truncated: a missed finger must pull).
 silhouette  ``R & ~H`` where the observed pixel is background (no depth, or farther
             than ``z_model + tau``) and more than ``silhouette_band`` pixels from the
-            observed hand (sensors drop and smear pixels along depth edges: pulling
-            the model into every hole shrinks it): the model point seen there, projected, against
+            observed hand (0 by default: see the config): the model point seen there, projected, against
             the nearest observed hand pixel (a distance transform of the observed
             silhouette at full resolution; 2 residuals in units of ``sigma_px``).
             Pixels where the sensor sees something near the model's depth that is
@@ -123,8 +122,21 @@ class RenderEnergyConfig:
         kernel: "cauchy", "geman_mcclure" or "l2".
         truncation: depth residuals beyond this (cm) cost a constant, pull nothing.
         sigma_px: width of the silhouette term, pixels (full resolution).
-        silhouette_band: dead zone of the silhouette term, pixels (full resolution): the
-            observed silhouette is uncertain by about this much (edge dropouts).
+        silhouette_band: dead zone of the silhouette term, pixels (full resolution):
+            model pixels this close to the observed hand pull nothing.  0 (none): a
+            dead zone on this side only, while every observed pixel the model misses
+            pulls (the points term), lets the model grow into it for free, and it did:
+            with 2 px the refinement grew the correspondence fit's hand by 1-3 % on
+            every template-simulator subject (similarity scale of the rest surface
+            against the truth), and the rest model overshot the truth's size.
+            Measured on the training subjects (100-105, 15 frames, 500 points, the
+            refinement started from the same correspondence fits), 2 / 1 / 0 px:
+            reference simulator rest model 0.731 / 0.719 / 0.676 mm, bone MAE 1.58 /
+            1.51 / 1.53 mm (signed +0.69 / +0.65 / +0.55), posed surfaces 1.47 / 1.46
+            / 1.38 mm, median model pixels outside the observed hand 8.4 / 7.7 / 6.6 %;
+            template simulator rest 0.390 / 0.400 / 0.374 mm (4 / 3 / 3 of 6 below the
+            best-scaled template), bone 0.62 / 0.66 / 0.72 mm, posed 0.83 / 0.82 /
+            0.79 mm.
         rebuild_px: rebuild a frame's BVH only when a surface vertex moved by more than
             this many (strided) pixels in the image since the last rebuild; otherwise
             the rays keep the triangles they hit and the intersection is recomputed
@@ -145,7 +157,7 @@ class RenderEnergyConfig:
     kernel: str = "cauchy"
     truncation: float = 2.0
     sigma_px: float = 2.0
-    silhouette_band: float = 2.0
+    silhouette_band: float = 0.0
     rebuild_px: float = 0.25
     min_cosine: float = 0.3
     lambda_depth: float = 1.0
@@ -691,10 +703,9 @@ class RenderProblem:
         zr = vj.depth
         zo_r = zo[vj.ray]
         tau_m = cfg.truncation / self.L
-        # The observed silhouette is uncertain by a few pixels (sensors drop and smear
-        # pixels along depth edges; flying pixels were removed), so model pixels within
-        # silhouette_band of the observed hand pull nothing, and the others are pulled
-        # to a target that far outside it (a dead zone, continuous at its edge).
+        # With a silhouette_band, model pixels within it of the observed hand pull
+        # nothing and the others are pulled to a target that far outside it (a dead
+        # zone, continuous at its edge); the default 0 pulls every one to the hand.
         near = tg.nearest.reshape(-1, 2)[vj.ray]
         pix = np.stack(np.unravel_index(vj.ray, tg.hand.shape)[::-1], axis=1).astype(np.float64) * cfg.stride
         off = pix - near
