@@ -9,6 +9,9 @@ old folder or the complete new one)::
       control.ply       personalised control mesh (the core), rest pose
       frames/<stem>.ply posed limit surface per frame (camera frame, metres), with the
                         frame's instance offsets
+      joints.json       the 21 keypoints of the common hand layout
+                        (:mod:`ahs.model.keypoints`) per frame, camera frame (metres)
+                        and projected (pixels), and in the rest pose (:func:`joints_document`)
 
 ``result.json`` (strict JSON: a value that is not finite is written as ``null`` and
 its JSON path is listed with the reason under ``"nulls"``)::
@@ -273,6 +276,34 @@ def update_result(out: str | Path, changes: Mapping[tuple[str, ...], Any],
 
 
 # -- writing ----------------------------------------------------------------------------------
+def joints_document(model: Any, params: FitParams, stems: Any, intrinsics: Any) -> dict[str, Any]:
+    """``joints.json`` of a fit (CONTRACT.md): the 21 keypoints of the skeleton.
+
+    The keypoints are the fitted skeleton's joints (:func:`ahs.model.kinematics.joint_positions`
+    at each frame's pose and the user's ``kappa``), so they carry no instance offsets:
+    they are what a tracker posing the personalised rig would see.
+
+    Returns:
+        ``{"layout": [21 names], "units": {...}, "frames": {stem: (21, 3) camera frame,
+        metres}, "pixels": {stem: (21, 2) (u, v) as :func:`ahs.sensor.camera.project`},
+        "rest": (21, 3) rest frame (wrist joint at the origin), metres}``.
+    """
+    from ahs.model.keypoints import KEYPOINTS, keypoint_map, keypoints
+    from ahs.sensor.camera import project
+
+    kmap = keypoint_map(model.template.bone_names)
+    frames, pixels = {}, {}
+    for f, stem in enumerate(stems):
+        h, t = kin.joint_positions(model.skeleton, params.theta[f], params.kappa)
+        k = keypoints(h.points, t.points, kmap)
+        frames[stem] = k
+        pixels[stem] = project(k, intrinsics)
+    h, t = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), params.kappa)
+    return {"layout": list(KEYPOINTS),
+            "units": {"frames": "m, camera frame", "pixels": "px, (u, v)", "rest": "m, rest frame"},
+            "frames": frames, "pixels": pixels, "rest": keypoints(h.points, t.points, kmap)}
+
+
 def write_fit(
     out: str | Path,
     outcome: FitOutcome,
@@ -348,13 +379,15 @@ def write_fit(
         "config": outcome.config,
         "history": outcome.history,
         "extra": outcome.extra,
-        "files": {"rest": "rest.ply", "control": "control.ply",
+        "files": {"rest": "rest.ply", "control": "control.ply", "joints": "joints.json",
                   "frames": {s: f"frames/{s}.ply" for s in data.stems}},
     }
     nulls: dict[str, str] = {}
     doc = strict_json(doc, nulls)
     doc["nulls"] = nulls
     text = json.dumps(doc, indent=2, allow_nan=False)  # fail before anything is written
+    joints_text = json.dumps(strict_json(joints_document(model, p, data.stems, data.intrinsics)),
+                             allow_nan=False)
     out = Path(out)
     rest_V = np.asarray(tess.W @ p.core)
     with atomic_dir(out, kind="fit") as tmp:
@@ -362,6 +395,7 @@ def write_fit(
         write_ply(tmp / "rest.ply", rest_V, tess.triangles, comment="rest pose")
         for stem, (V, F) in zip(data.stems, surfaces):
             write_ply(tmp / "frames" / f"{stem}.ply", V, F)
+        (tmp / "joints.json").write_text(joints_text + "\n", encoding="utf-8")
         (tmp / "result.json").write_text(text + "\n", encoding="utf-8")
     return out
 

@@ -190,3 +190,54 @@ def test_compute_metrics_with_ground_truth(tmp_path):
     assert "rest" in g
     print(f"true pose + template core: E_d2m {m['E_d2m_mm']:.2f} mm, E_m2d {m['E_m2d_px']:.2f} px, "
           f"fit->true {g['surface']['fit_to_true']['mean_mm']:.2f} mm, bones {g['bones']['mean_abs_mm']:.2f} mm")
+
+
+def test_joints_json(tmp_path, fit_case):
+    """joints.json: the 21 keypoints of the common layout, posed as fitted (camera frame,
+    the frame of frames/<stem>.ply), projected with the sequence's camera, and at rest."""
+    from scipy.spatial import cKDTree
+
+    from ahs.model.keypoints import KEYPOINTS
+
+    model, data, outcome = fit_case
+    out = write_fit(tmp_path / "fit", outcome, model, data, level=2)
+    doc = json.loads((out / "joints.json").read_text())
+    raw = json.loads((out / "result.json").read_text())
+    assert raw["files"]["joints"] == "joints.json"
+    assert doc["layout"] == list(KEYPOINTS) and len(KEYPOINTS) == 21
+    assert (KEYPOINTS[0], KEYPOINTS[4], KEYPOINTS[8], KEYPOINTS[20]) == ("wrist", "thumb_tip", "index_tip", "little_tip")
+    p = outcome.params
+    res = read_fit(out)
+    lengths = raw["parameters"]["shape"]["bone_lengths_mm"]
+    side = model.template.bone_names[0].rsplit(".", 1)[1]
+    for f, stem in enumerate(data.stems):
+        K = np.asarray(doc["frames"][stem])
+        assert K.shape == (21, 3)
+        # The wrist joint is the rigid transform's origin.
+        assert np.allclose(K[0], p.theta[f, 3:6])
+        # Every joint lies inside the posed hand: within a finger's radius of its surface.
+        d, _ = cKDTree(res.frames[stem][0]).query(K)
+        assert d.max() < 0.015, d.max()
+        # Pixels: the pinhole projection of the camera-frame joints.
+        uv = np.asarray(doc["pixels"][stem])
+        assert np.allclose(uv[:, 0], INTR.fx * K[:, 0] / K[:, 2] + INTR.cx)
+        assert np.allclose(uv[:, 1], INTR.fy * K[:, 1] / K[:, 2] + INTR.cy)
+    # At rest: the wrist at the origin; consecutive joints of a digit are its bones' lengths.
+    R = np.asarray(doc["rest"])
+    assert np.allclose(R[0], 0.0)
+    for d_i, digit in enumerate(("thumb", "index", "middle", "ring", "little")):
+        k0 = 1 + 4 * d_i
+        for j in range(3):
+            bone = f"finger{d_i + 1}-{j + 1}.{side}"
+            assert np.linalg.norm(R[k0 + j + 1] - R[k0 + j]) * 1e3 == pytest.approx(lengths[bone], rel=1e-9)
+
+
+def test_keypoint_map_names_missing_bones():
+    from ahs.model.keypoints import keypoint_map
+
+    names = load_hand("left").template.bone_names
+    km = keypoint_map(names)
+    assert km.bone.shape == (21,) and km.tail.sum() == 5
+    assert keypoint_map([n.rsplit(".", 1)[0] for n in names]).bone.tolist() == km.bone.tolist()
+    with pytest.raises(ValueError, match="finger5-3"):
+        keypoint_map([n for n in names if not n.startswith("finger5-3")])
