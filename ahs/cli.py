@@ -56,13 +56,15 @@ def _build_parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("model", help="the hand model")
     msub = m.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
-    e = msub.add_parser("export", help="write control.ply and surface.ply (metres)")
+    e = msub.add_parser("export", help="write control.ply and surface.ply (metres), with --gltf model.glb")
     e.add_argument("--out", required=True, type=Path, help="output folder")
     e.add_argument("--hand", default="left", choices=HANDS, help="%(choices)s (default %(default)s)")
     e.add_argument("--pose", default="rest", choices=POSES, help="%(choices)s (default %(default)s)")
     e.add_argument("--seed", type=int, default=0, help="seed of the random pose")
     e.add_argument("--density", type=int, default=3,
                    help="limit-surface samples per patch edge, density^2 triangles per face (default 3)")
+    e.add_argument("--gltf", action="store_true",
+                   help="also write model.glb: the template rigged (binary glTF 2.0, one keyframe in --pose)")
     e.add_argument("--force", action="store_true", help=FORCE_HELP)
     c = msub.add_parser("check", help="check surface.ply against an independent Loop subdivision")
     c.add_argument("dir", type=Path, help="a folder written by 'ahs model export'")
@@ -194,11 +196,13 @@ def _build_parser() -> argparse.ArgumentParser:
 def _model_export(args: argparse.Namespace) -> int:
     from ahs.export import export_model
 
-    info = export_model(args.out, args.hand, args.pose, args.seed, args.density, force=args.force)
+    info = export_model(args.out, args.hand, args.pose, args.seed, args.density, force=args.force,
+                        gltf=args.gltf)
     print(
         f"ahs: wrote {args.out}/control.ply ({info['control']['vertices']} vertices, "
         f"{info['control']['faces']} faces) and surface.ply ({info['surface']['vertices']} vertices, "
-        f"{info['surface']['faces']} faces), {args.hand} hand, {args.pose} pose"
+        f"{info['surface']['faces']} faces){' and model.glb' if args.gltf else ''}, {args.hand} hand, "
+        f"{args.pose} pose"
     )
     return 0
 

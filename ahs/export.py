@@ -1,4 +1,5 @@
-"""``ahs model export``: the hand model as PLY files (control mesh and limit surface)."""
+"""``ahs model export``: the hand model as PLY files (control mesh and limit surface), and
+optionally rigged as binary glTF (``model.glb``, :mod:`ahs.model.rig`)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ def export_model(
     seed: int = 0,
     density: int = 3,
     force: bool = False,
+    gltf: bool = False,
 ) -> dict:
     """Write ``control.ply``, ``surface.ply`` and ``model.json`` into ``out`` (atomically).
 
@@ -38,6 +40,8 @@ def export_model(
         seed: seed of the random pose.
         density: samples per patch edge of the limit-surface tessellation (1-32);
             the surface has ``density**2`` triangles per control face.
+        gltf: also write ``model.glb``: the template rigged (its rest surface at
+            ``density``, the skeleton, skin weights) with one keyframe in ``pose``.
 
     Returns:
         The contents of model.json.
@@ -69,6 +73,7 @@ def export_model(
         "units": "metres",
         "frame": frame,
         "density": density,
+        "files": ["control.ply", "surface.ply", "model.json"] + (["model.glb"] if gltf else []),
         "control": {"vertices": int(len(ctrl)), "faces": int(len(model.template.faces))},
         "surface": {"vertices": int(len(pts)), "faces": int(len(tris))},
         "theta": theta.tolist(),
@@ -81,5 +86,11 @@ def export_model(
     with atomic_dir(out, kind="model") as tmp:
         write_ply(tmp / "control.ply", ctrl, model.template.faces, comment=f"ahs {hand} control mesh, {frame}, metres")
         write_ply(tmp / "surface.ply", pts, tris, comment=f"ahs {hand} Loop limit surface, {frame}, metres")
+        if gltf:
+            from ahs.io.gltf import write_rig
+            from ahs.model.rig import hand_rig
+
+            write_rig(tmp / "model.glb", hand_rig(model, model.template.vertices, kappa, theta[None], (pose,), density),
+                      generator=f"ahs {__version__}")
         write_json(tmp / "model.json", info)
     return info

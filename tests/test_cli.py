@@ -41,6 +41,26 @@ def test_model_export_writes_readable_plys(tmp_path, hand, pose, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("pose", ["rest", "random"])
+def test_model_export_gltf(tmp_path, pose, capsys):
+    """--gltf: the template rigged; its one keyframe, posed by plain LBS, is surface.ply."""
+    import pygltflib
+
+    from ahs.io.gltf import pose_rig, read_rig
+
+    out = tmp_path / pose
+    assert main(["model", "export", "--out", str(out), "--pose", pose, "--seed", "3", "--density", "2",
+                 "--gltf"]) == 0
+    assert "model.glb" in capsys.readouterr().out
+    assert pygltflib.GLTF2().load_binary(str(out / "model.glb")).asset.version == "2.0"
+    rig = read_rig(out / "model.glb")
+    surf = read_ply(out / "surface.ply")
+    assert np.array_equal(rig.faces, surf.faces) and rig.keyframe_names == (pose,)
+    d = np.linalg.norm(pose_rig(rig, 0) - surf.vertices, axis=1) * 1e3
+    assert d.mean() < (1e-3 if pose == "rest" else 0.5), d.mean()
+    assert "model.glb" in json.loads((out / "model.json").read_text())["files"]
+
+
 def test_random_pose_depends_on_seed(tmp_path):
     for s in (1, 2):
         assert main(["model", "export", "--out", str(tmp_path / str(s)), "--pose", "random", "--seed", str(s),

@@ -9,6 +9,8 @@ old folder or the complete new one)::
       control.ply       personalised control mesh (the core), rest pose
       frames/<stem>.ply posed limit surface per frame (camera frame, metres), with the
                         frame's instance offsets
+      model.glb         the personalised hand rigged (:func:`ahs.model.rig.hand_rig`, :mod:`ahs.io.gltf`):
+                        rest surface, skeleton, skin weights, a keyframe per frame
       joints.json       the 21 keypoints of the common hand layout
                         (:mod:`ahs.model.keypoints`) per frame, camera frame (metres)
                         and projected (pixels), and in the rest pose (:func:`joints_document`)
@@ -52,8 +54,10 @@ from ahs import __version__
 from ahs.errors import InputError
 from ahs.fit.types import FitData, FitOutcome, FitParams
 from ahs.io.atomic import atomic_dir
+from ahs.io.gltf import write_rig
 from ahs.io.ply import read_ply, write_ply
 from ahs.model import kinematics as kin
+from ahs.model.rig import hand_rig
 
 __all__ = ["FitResult", "write_fit", "read_fit", "posed_surfaces", "compute_metrics",
            "software_versions", "strict_json", "truth_metrics", "update_result", "FORMAT", "FORMAT_VERSION", "SURFACE_LEVEL"]
@@ -379,7 +383,7 @@ def write_fit(
         "config": outcome.config,
         "history": outcome.history,
         "extra": outcome.extra,
-        "files": {"rest": "rest.ply", "control": "control.ply", "joints": "joints.json",
+        "files": {"rest": "rest.ply", "control": "control.ply", "joints": "joints.json", "model": "model.glb",
                   "frames": {s: f"frames/{s}.ply" for s in data.stems}},
     }
     nulls: dict[str, str] = {}
@@ -396,6 +400,8 @@ def write_fit(
         for stem, (V, F) in zip(data.stems, surfaces):
             write_ply(tmp / "frames" / f"{stem}.ply", V, F)
         (tmp / "joints.json").write_text(joints_text + "\n", encoding="utf-8")
+        write_rig(tmp / "model.glb", hand_rig(model, p.core, p.kappa, p.theta, data.stems, level),
+                  generator=f"ahs {__version__}")
         (tmp / "result.json").write_text(text + "\n", encoding="utf-8")
     return out
 

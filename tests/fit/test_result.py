@@ -241,3 +241,49 @@ def test_keypoint_map_names_missing_bones():
     assert keypoint_map([n.rsplit(".", 1)[0] for n in names]).bone.tolist() == km.bone.tolist()
     with pytest.raises(ValueError, match="finger5-3"):
         keypoint_map([n for n in names if not n.startswith("finger5-3")])
+
+
+def test_model_glb_round_trip(tmp_path, fit_case):
+    """model.glb: the personalised rest surface, skeleton and weights, a keyframe per
+    frame; plain LBS of the stored mesh with the animated joints gives the posed fit
+    (instance offsets are not part of a rig: frame f0 has none, f1 has some)."""
+    import pygltflib
+
+    from ahs.fit.result import keyframe_times
+    from ahs.fit.metrics import point_surface_distance
+    from ahs.io.gltf import pose_rig, read_rig
+
+    model, data, outcome = fit_case
+    out = write_fit(tmp_path / "fit", outcome, model, data, level=2)
+    assert json.loads((out / "result.json").read_text())["files"]["model"] == "model.glb"
+    doc = pygltflib.GLTF2().load_binary(str(out / "model.glb"))
+    assert doc.asset.version == "2.0" and len(doc.skins[0].joints) == model.n_bones
+    assert {"POSITION", "NORMAL", "JOINTS_0", "WEIGHTS_0"} <= {k for k, v in vars(doc.meshes[0].primitives[0].attributes).items() if v is not None}
+    rig = read_rig(out / "model.glb")
+    res = read_fit(out)
+    assert np.allclose(rig.vertices, res.rest[0], atol=1e-6) and np.array_equal(rig.faces, res.rest[1])
+    assert np.allclose(rig.weights.sum(axis=1), 1.0, atol=1e-6) and rig.joints.max() < model.n_bones
+    assert rig.names == tuple(model.template.bone_names) and rig.keyframe_names == data.stems
+    assert np.array_equal(rig.parents, model.skeleton.parents)
+    # The bind pose is the rest pose: the joints at the user's rest joint positions.
+    heads, _ = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), outcome.params.kappa)
+    assert np.allclose(rig.bind[:, :3, 3], heads.points, atol=1e-6)
+    assert np.allclose(rig.times, keyframe_times(data.stems))
+    for f, stem in enumerate(data.stems):
+        V = pose_rig(rig, f)
+        # The animated joints are the fitted skeleton, posed.
+        h, _ = kin.joint_positions(model.skeleton, outcome.params.theta[f], outcome.params.kappa)
+        assert np.allclose(rig.world[f][:, :3, 3], h.points, atol=1e-5)
+        d = np.linalg.norm(V - res.frames[stem][0], axis=1) * 1e3
+        assert d.mean() < (0.5 if f == 0 else 1.0), (stem, d.mean())
+        # And it is a hand in the camera frame where the depth saw it.
+        dd = point_surface_distance(data.frames[f].all_points, (V, rig.faces))
+        assert np.median(dd) < 0.5e-3, np.median(dd)
+
+
+def test_keyframe_times():
+    from ahs.fit.result import keyframe_times
+
+    assert np.allclose(keyframe_times(["000", "008", "016"]), [0.0, 8 / 30, 16 / 30])
+    assert np.allclose(keyframe_times(["a", "b"]), [0.0, 1 / 30])
+    assert np.allclose(keyframe_times(["010", "002"]), [0.0, 1 / 30])
