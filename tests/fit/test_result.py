@@ -249,7 +249,7 @@ def test_model_glb_round_trip(tmp_path, fit_case):
     (instance offsets are not part of a rig: frame f0 has none, f1 has some)."""
     import pygltflib
 
-    from ahs.fit.result import keyframe_times
+    from ahs.model.rig import keyframe_times
     from ahs.fit.metrics import point_surface_distance
     from ahs.io.gltf import pose_rig, read_rig
 
@@ -282,7 +282,7 @@ def test_model_glb_round_trip(tmp_path, fit_case):
 
 
 def test_keyframe_times():
-    from ahs.fit.result import keyframe_times
+    from ahs.model.rig import keyframe_times
 
     assert np.allclose(keyframe_times(["000", "008", "016"]), [0.0, 8 / 30, 16 / 30])
     assert np.allclose(keyframe_times(["a", "b"]), [0.0, 1 / 30])
