@@ -76,7 +76,7 @@ class FitResult:
     """A fit read back from disk (:func:`read_fit`).
 
     Attributes:
-        path: the fit folder.
+        path: the fit folder (None for a fit kept in memory only, :func:`ahs.api.fit_depth`).
         method: "correspondence", "render" or "both".
         handedness: "left" or "right".
         stems: fitted frames, in order.
@@ -89,7 +89,7 @@ class FitResult:
         sequence: the fitted sequence folder (:func:`sequence_path`), None if not recorded.
     """
 
-    path: Path
+    path: Path | None
     method: str
     handedness: str
     stems: tuple[str, ...]
