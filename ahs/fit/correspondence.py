@@ -65,6 +65,7 @@ import numpy as np
 from ahs.fit import energy as en
 from ahs.fit import forked
 from ahs.fit.lm import LMConfig, levenberg_marquardt, print_progress
+from ahs.fit.stopping import stopped_moving
 from ahs.fit.types import FitData, FitOutcome, FitParams
 from ahs.model import kinematics as kin
 from ahs.model import loop
@@ -364,35 +365,6 @@ def stage_points(frame_of: np.ndarray, keep: np.ndarray, points: int) -> np.ndar
     return np.concatenate(out) if out else idx
 
 
-def _stopped_moving(model: Any, tol_m: float) -> Callable[[en.State, en.State], bool] | None:
-    """``(a, b) -> bool``: from state a to state b, no core vertex and no rest joint
-    moved by ``tol_m`` or more, nor did the posed joints of the median frame (None
-    when ``tol_m`` is 0).  The median, not the maximum, over frames: measured, one
-    frame of 15 (a side view) kept sliding a finger by 0.1-2.6 mm per step for 20
-    steps while the rest model and every other frame had settled."""
-    if not tol_m > 0:
-        return None
-    skel = model.skeleton
-    rest_theta = kin.identity_pose(model.n_bones)
-
-    def joints(st: en.State) -> np.ndarray:
-        """(1 + F, 2B, 3): rest joints, then each frame's posed joints."""
-        out = []
-        for th in (rest_theta, *st.theta):
-            h, t = kin.joint_positions(skel, th, st.kappa)
-            out.append(np.concatenate([h.points, t.points]))
-        return np.stack(out)
-
-    def moved_less(a: en.State, b: en.State) -> bool:
-        ja, jb = joints(a), joints(b)
-        move = np.abs(ja - jb).max(axis=(1, 2))
-        core = np.abs(a.core - b.core).max(initial=0.0)
-        posed = float(np.median(move[1:])) if len(move) > 1 else 0.0
-        return bool(max(core, move[0], posed) < tol_m)
-
-    return moved_less
-
-
 def _add_lm_timings(timings: dict[str, float], stage: str, res: Any) -> None:
     """A stage's LM time split: ``stage_<name>_evaluate_s`` (residuals and Jacobians),
     ``_solve_s`` (the damped system), ``_reproject_s`` (closest-point re-projection
@@ -521,7 +493,7 @@ class CorrespondenceFitter:
         res = levenberg_marquardt(prob.evaluate, prob.retract, sub, lm_cfg, prob.layout.n_point_blocks, 2, cb, it0,
                                   {"stage": stage.name, "method": "lifted"}, post, prob.precond_blocks(),
                                   lambda d, p=prob: p.clip_correspondence_step(d, cfg.max_uv_step),
-                                  _stopped_moving(model, cfg.stop_move_mm * 1e-3))
+                                  stopped_moving(model, cfg.stop_move_mm * 1e-3))
         fi, uv = state.face_idx.copy(), state.uv.copy()
         fi[idx], uv[idx] = res.state.face_idx, res.state.uv
         return res.state.replace(face_idx=fi, uv=uv), res

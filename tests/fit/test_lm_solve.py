@@ -12,6 +12,7 @@ import scipy.sparse as sp
 from ahs.fit import correspondence as corr
 from ahs.fit import energy as en
 from ahs.fit import lm
+from ahs.fit.stopping import stopped_moving
 from ahs.model.hand import load_hand
 
 from test_energy import small_problem  # noqa: E402 - tests/fit is on the path (rootdir conftest)
@@ -183,8 +184,8 @@ def test_converged_stops_after_patience_accepted_steps_in_a_row():
 
 def test_stopped_moving_uses_the_rest_model_and_the_median_frame(hand, rng):
     prob, st = small_problem(hand, rng, use_instances=True, F=3, n=10)
-    rule = corr._stopped_moving(hand, 1e-4)
-    assert corr._stopped_moving(hand, 0.0) is None
+    rule = stopped_moving(hand, 1e-4)
+    assert stopped_moving(hand, 0.0) is None
     assert rule(st, st)
     # One frame's pose sliding does not keep the stage running; the median frame's does.
     th = st.theta.copy()
