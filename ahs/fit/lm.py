@@ -390,6 +390,7 @@ def solve_damped(
     block: int = 2,
     precond_blocks: "list[np.ndarray] | BlockPreconditioner | None" = None,
     column_map: sp.csr_matrix | None = None,
+    cache: dict | None = None,
 ) -> np.ndarray:
     """Solve ``(J^T J + mu diag(D)) delta = -g``, eliminating point blocks if any.
 
@@ -403,11 +404,21 @@ def solve_damped(
             delta' = -g`` with g and D given in those coordinates (``T^T J^T r`` and the
             column norms of ``J T``); returns delta'.  The reduced matrix is formed in
             J's own coordinates (its rows are sparser there) and then transformed.
+        cache: a dict kept by the caller for as long as ``J`` is the same (LM's
+            rejected steps re-solve with the same J and a larger mu): without point
+            blocks ``J^T J`` is kept in it and formed once per J.  Measured on the
+            bench's render refinement: ``J^T J`` 0.68 s of a 1.34 s solve, and 6 of its
+            12 iterations rejected.
     """
     n = J.shape[1]
     npb = n_point_blocks * block
     if npb == 0:
-        return _solve_sym((J.T @ J).tocsr(), -g, cfg, precond_blocks, column_map, mu * D)
+        S = None if cache is None else cache.get("gram")
+        if S is None:
+            S = (J.T @ J).tocsr()
+            if cache is not None:
+                cache["gram"] = S
+        return _solve_sym(S, -g, cfg, precond_blocks, column_map, mu * D)
     n1 = n - npb
     T1 = None
     if column_map is not None:
@@ -553,6 +564,7 @@ def levenberg_marquardt(
     n_acc = 0
     n_rej = 0
     streak = 0
+    fresh, cache = True, {}  # g, D and the cache belong to the current J
     it = 0
     if not math.isfinite(E):
         raise FloatingPointError("the starting energy is not finite")
@@ -564,23 +576,26 @@ def levenberg_marquardt(
         J, r = ev["J"], ev["r"]
         matrix_free = isinstance(J, spla.LinearOperator)
         Tm = None if matrix_free else ev.get("column_map")
-        g = J.rmatvec(r) if matrix_free else J.T @ r
-        if Tm is not None:
-            g = Tm.T @ g
-        if np.max(np.abs(g), initial=0.0) < config.gtol:
-            reason, it = "gradient", it - 1
-            break
-        if matrix_free:
-            D = np.asarray(ev["jtj_diag"], dtype=np.float64).copy()
-        else:
-            D = column_norms2(J, Tm)
-        D = np.maximum(D, 1e-12 * max(D.max(initial=0.0), 1e-300))
+        if fresh:
+            # What depends on J and r only, kept over rejected steps (same J, larger mu).
+            fresh, cache = False, {}
+            g = J.rmatvec(r) if matrix_free else J.T @ r
+            if Tm is not None:
+                g = Tm.T @ g
+            if np.max(np.abs(g), initial=0.0) < config.gtol:
+                reason, it = "gradient", it - 1
+                break
+            if matrix_free:
+                D = np.asarray(ev["jtj_diag"], dtype=np.float64).copy()
+            else:
+                D = column_norms2(J, Tm)
+            D = np.maximum(D, 1e-12 * max(D.max(initial=0.0), 1e-300))
         try:
             if matrix_free:
                 delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
             else:
                 delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
-                                     precond_blocks, Tm)
+                                     precond_blocks, Tm, cache)
         except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             if isinstance(exc, ValueError) and "point" in str(exc):
                 raise
@@ -619,6 +634,7 @@ def levenberg_marquardt(
                 tim["post_step"] += tp - ta
                 ta = tp
             ev = evaluate(state, True)
+            fresh = True
             E_post = float(ev["r"] @ ev["r"])
             if math.isfinite(E_post) and E_post <= E:
                 dec += E - E_post

@@ -253,3 +253,45 @@ def test_a_small_dense_system_is_solved_by_dense_cholesky_with_the_same_step(rng
 
     monkeypatch.setattr(lm.sla, "cho_factor", refuse)
     np.testing.assert_allclose(lm.solve_damped(J, g, 1e-3, D, lm.LMConfig()), sparse, rtol=1e-10, atol=1e-14)
+
+
+def test_rejected_steps_reuse_the_gram_matrix(rng):
+    """LM's rejected steps re-solve with the same J: J^T J is formed once per J (the
+    cache), and the steps are the ones an uncached solve gives."""
+    J = sp.random(60, 12, density=0.3, random_state=1, format="csr") + sp.eye(60, 12, format="csr")
+    g = rng.normal(size=12)
+    D = lm.column_norms2(J)
+    cfg = lm.LMConfig()
+    cache: dict = {}
+    a = lm.solve_damped(J, g, 1e-3, D, cfg, cache=cache)
+    gram = cache["gram"]
+    b = lm.solve_damped(J, g, 1e-1, D, cfg, cache=cache)
+    assert cache["gram"] is gram
+    np.testing.assert_allclose(a, lm.solve_damped(J, g, 1e-3, D, cfg), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(b, lm.solve_damped(J, g, 1e-1, D, cfg), rtol=1e-12, atol=1e-14)
+    assert not np.allclose(a, b)
+
+    # In the loop: a mildly nonlinear problem from far off rejects steps; each
+    # Jacobian's transpose is taken twice (g, and J^T J), however many solves use it.
+    formed: list[int] = []
+
+    class Counting(sp.csr_matrix):
+        @property
+        def T(self):
+            formed.append(id(self))
+            return super().T
+
+    target = np.array([1.0, -2.0])
+
+    def evaluate(x, jac):
+        out = {"r": np.array([x[0], 10 * x[1]]) - target + 2.0 * np.sin(3 * x)}
+        if jac:
+            out["J"] = Counting(sp.diags([1.0, 10.0]) + sp.diags(6.0 * np.cos(3 * x)))
+        return out
+
+    res = lm.levenberg_marquardt(evaluate, lambda x, d: x + d, np.array([8.0, 8.0]),
+                                 lm.LMConfig(max_iterations=40, mu0=1e-8, ftol=0.0), callback=None)
+    assert sum(not h["accepted"] for h in res.history) > 0
+    from collections import Counter
+
+    assert max(Counter(formed).values()) == 2
