@@ -68,5 +68,6 @@ def test_readme_example_runs(tmp_path, monkeypatch):
     section = text[text.index("## Python API"):]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     monkeypatch.chdir(tmp_path)
-    exec(compile(code, "README.md", "exec"), {})
-    assert (tmp_path / "api_demo" / "fit" / "model.glb").is_file()
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert scope["fit"].path is None and len(scope["rest_vertices"]) > 1000
