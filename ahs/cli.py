@@ -327,9 +327,11 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    config = Path(__file__).resolve().parents[1] / "experiments" / "quickstart.toml"
+    from ahs.resources import shipped_dir
+
+    config = shipped_dir("experiments") / "quickstart.toml"
     if not config.is_file():
-        raise InputError("the quickstart config is not there (ahs demo runs from a checkout of ahs)", config)
+        raise InputError("the quickstart config is not there (it ships in experiments/ and in the wheel)", config)
     args.config, args.force, args.smoke, args.scheduler, args.no_report = config, False, False, None, False
     args.overrides, args.jobs = [], None
     return _run(args)

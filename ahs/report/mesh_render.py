@@ -40,8 +40,8 @@ _FRAME_MARGIN = 1.12
 
 
 def preview_scene_path() -> Path:
-    """The preview scene: ``$AHS_SCENES/preview.xml`` if that exists, else
-    ``<repo>/scenes/preview.xml`` (the same folder lookup as the sensor presets).
+    """The preview scene: ``$AHS_SCENES/preview.xml`` if that exists, else the shipped
+    ``scenes/preview.xml`` (:func:`ahs.resources.shipped_dir`, as the sensor presets).
 
     Raises:
         InputError: no preview scene in either place.
@@ -50,13 +50,15 @@ def preview_scene_path() -> Path:
     env = os.environ.get("AHS_SCENES")
     if env:
         candidates.append(Path(env) / PREVIEW_SCENE)
-    candidates.append(Path(__file__).resolve().parents[2] / "scenes" / PREVIEW_SCENE)
+    from ahs.resources import shipped_dir
+
+    candidates.append(shipped_dir("scenes") / PREVIEW_SCENE)
     for p in candidates:
         if p.is_file():
             return p
     raise InputError("the mesh preview scene is missing; looked for "
                      + ", ".join(str(p) for p in candidates)
-                     + " (it ships in the repository's scenes/ folder)")
+                     + " (it ships in the repository's scenes/ folder and in the wheel)")
 
 
 def srgb_to_linear(c: npt.ArrayLike) -> np.ndarray:

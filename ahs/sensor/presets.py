@@ -44,9 +44,12 @@ PRESET_FILES = {
 
 
 def scenes_dir() -> Path:
-    """The folder of the preset XMLs: ``$AHS_SCENES`` or ``<repo>/scenes``."""
+    """The folder of the preset XMLs: ``$AHS_SCENES``, else the shipped scenes
+    (:func:`ahs.resources.shipped_dir`: the checkout's ``scenes/`` or the wheel's copy)."""
+    from ahs.resources import shipped_dir
+
     env = os.environ.get("AHS_SCENES")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "scenes"
+    return Path(env) if env else shipped_dir("scenes")
 
 
 @dataclass(frozen=True)
