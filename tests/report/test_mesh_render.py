@@ -118,8 +118,11 @@ def test_preview_scene_lookup(tmp_path, monkeypatch):
     shutil.copy(repo_scene, tmp_path / "preview.xml")
     monkeypatch.setenv("AHS_SCENES", str(tmp_path))
     assert mesh_render.preview_scene_path() == tmp_path / "preview.xml"
-    # Neither $AHS_SCENES nor the repository has one: a clear error naming both.
+    # Neither $AHS_SCENES nor the shipped scenes (checkout or wheel) have one: a clear
+    # error naming both places.
+    import ahs.resources
+
     (tmp_path / "preview.xml").unlink()
-    monkeypatch.setattr(mesh_render, "__file__", str(tmp_path / "a" / "b" / "mesh_render.py"))
+    monkeypatch.setattr(ahs.resources, "_PACKAGE", tmp_path / "a" / "ahs")
     with pytest.raises(InputError, match="preview.xml"):
         mesh_render.preview_scene_path()
