@@ -273,12 +273,12 @@ def test_rejected_steps_reuse_the_gram_matrix(rng):
 
     # In the loop: a mildly nonlinear problem from far off rejects steps; each
     # Jacobian's transpose is taken twice (g, and J^T J), however many solves use it.
-    formed: list[int] = []
+    formed: list = []  # the Jacobians themselves: alive, their ids are not reused
 
     class Counting(sp.csr_matrix):
         @property
         def T(self):
-            formed.append(id(self))
+            formed.append(self)
             return super().T
 
     target = np.array([1.0, -2.0])
@@ -294,4 +294,4 @@ def test_rejected_steps_reuse_the_gram_matrix(rng):
     assert sum(not h["accepted"] for h in res.history) > 0
     from collections import Counter
 
-    assert max(Counter(formed).values()) == 2
+    assert max(Counter(id(J) for J in formed).values()) == 2
