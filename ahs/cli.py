@@ -338,17 +338,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _sample(args: argparse.Namespace) -> int:
-    from ahs.config import load_config
-    from ahs.infer.posterior import PosteriorConfig, run_posterior
+    from ahs.api import sample_posterior
 
-    sets = list(args.overrides)
-    for opt, key in (("steps", "sampler.steps"), ("walkers", "sampler.walkers"), ("seed", "sampler.seed"),
-                     ("likelihood", "likelihood.kind"), ("temperature", "likelihood.temperature")):
-        v = getattr(args, opt)
-        if v is not None:
-            sets.append(f"{key}={v!r}" if isinstance(v, str) else f"{key}={v}")
-    cfg = load_config(PosteriorConfig, args.config, sets)
-    doc = run_posterior(args.fit, cfg, quiet=args.quiet, seq_path=args.seq, force=args.force)
+    doc = sample_posterior(args.fit, args.config, args.overrides, steps=args.steps, walkers=args.walkers,
+                           seed=args.seed, likelihood=args.likelihood, temperature=args.temperature,
+                           seq=args.seq, force=args.force, quiet=args.quiet)
     sd = ", ".join(f"{k} {v['mcmc']['sd']:.2f}" for k, v in doc["quantities"].items())
     print(f"ahs: wrote {args.fit}/posterior: {doc['iterations']} steps, tau_max {doc['tau_max']:.1f}, "
           f"posterior sd (mm): {sd}")

@@ -139,7 +139,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -150,6 +150,9 @@ from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
 from ahs.model.pose_prior import limit_residuals, prior_residuals
+
+if TYPE_CHECKING:
+    from ahs.fit.lm import BlockPreconditioner
 
 __all__ = [
     "EnergyConfig",
@@ -702,7 +705,7 @@ class Problem:
             "rotations", and if jacobian "J" (csr (R, n)) and "point_rows" (N, k) int64:
             the rows of J in which each point's correspondence appears.
         """
-        cfg, em, L = self.cfg, self.em, self.cfg.length_unit
+        cfg, em = self.cfg, self.em
         N = self.N
         rs: dict[str, np.ndarray] = {}
         coos: dict[str, _Coo] = {t: _Coo() for t in TERMS}
@@ -941,8 +944,7 @@ class Problem:
 
     def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
                    rows: list, cols_out: list, vals: list) -> None:
-        # r_out: (n_samples, 2), frame f's rows of the residual.
-        """Model-to-data rows of frame f: for every surface sample that projects outside
+        """Model-to-data rows of frame f (into ``r_out``, (n_samples, 2), and the COO lists): for every surface sample that projects outside
         the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
         centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
         number of samples; so the frame's energy is lambda_m2d times the mean squared

@@ -564,7 +564,7 @@ def levenberg_marquardt(
     n_acc = 0
     n_rej = 0
     streak = 0
-    fresh, cache = True, {}  # g, D and the cache belong to the current J
+    fresh = True  # g, D and the solve's cache are those of the current J
     it = 0
     if not math.isfinite(E):
         raise FloatingPointError("the starting energy is not finite")

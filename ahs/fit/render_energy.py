@@ -123,7 +123,7 @@ class RenderEnergyConfig:
         truncation: depth residuals beyond this (cm) cost a constant, pull nothing.
         sigma_px: width of the silhouette term, pixels (full resolution).
         silhouette_band: dead zone of the silhouette term, pixels (full resolution):
-            model pixels this close to the observed hand pull nothing.  0 (none): a
+            model pixels this close to the observed hand pull nothing.  0: none.  A
             dead zone on this side only, while every observed pixel the model misses
             pulls (the points term), lets the model grow into it for free, and it did:
             with 2 px the refinement grew the correspondence fit's hand by 1-3 % on

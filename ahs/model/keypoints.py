@@ -35,6 +35,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from ahs.model.template import bone_stem
+
 __all__ = ["KEYPOINTS", "KeypointMap", "keypoint_map", "keypoints"]
 
 _DIGITS = ("thumb", "index", "middle", "ring", "little")
@@ -68,7 +70,7 @@ def keypoint_map(bone_names: Any) -> KeypointMap:
     Raises:
         ValueError: a bone the layout needs is missing (names it).
     """
-    stems = [str(n).rsplit(".", 1)[0] if str(n).endswith((".L", ".R")) else str(n) for n in bone_names]
+    stems = [bone_stem(str(n)) for n in bone_names]
     wanted = [("wrist", False)]
     for d in range(1, 6):
         wanted += [(f"finger{d}-1", False), (f"finger{d}-2", False), (f"finger{d}-3", False), (f"finger{d}-3", True)]

@@ -25,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ahs.errors import InputError
+from ahs.resources import shipped_dir
 
 __all__ = ["PREVIEW_SCENE", "DEFAULT_COLOR", "preview_scene_path", "render_mesh_png",
            "srgb_to_linear", "linear_to_srgb"]
@@ -50,8 +51,6 @@ def preview_scene_path() -> Path:
     env = os.environ.get("AHS_SCENES")
     if env:
         candidates.append(Path(env) / PREVIEW_SCENE)
-    from ahs.resources import shipped_dir
-
     candidates.append(shipped_dir("scenes") / PREVIEW_SCENE)
     for p in candidates:
         if p.is_file():

@@ -32,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ahs.errors import InputError
+from ahs.resources import shipped_dir
 from ahs.sensor.camera import Intrinsics
 
 #: Preset name -> file in the scenes folder.
@@ -46,8 +47,6 @@ PRESET_FILES = {
 def scenes_dir() -> Path:
     """The folder of the preset XMLs: ``$AHS_SCENES``, else the shipped scenes
     (:func:`ahs.resources.shipped_dir`: the checkout's ``scenes/`` or the wheel's copy)."""
-    from ahs.resources import shipped_dir
-
     env = os.environ.get("AHS_SCENES")
     return Path(env) if env else shipped_dir("scenes")
 
