@@ -49,7 +49,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import sys
 import tempfile
 import time
 from collections.abc import Iterator, Sequence
@@ -57,6 +56,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ahs import progress
 
 __all__ = ["BENCH_FORMAT", "bench_fit", "bench_render", "bench_sample", "fit_table", "write_json"]
 
@@ -490,8 +491,7 @@ def bench_fit(frames: Sequence[int] = (15, 5), method: str = "both", simulator: 
     variant = ensure_variant(None)  # Mitsuba and Dr.Jit are loaded before the first timed fit
 
     def say(msg: str) -> None:
-        if not quiet:
-            print(f"ahs bench fit: {msg}", file=sys.stderr, flush=True)
+        progress.say(f"ahs bench fit: {msg}", quiet)
 
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="ahs-bench-fit-") as tmp:

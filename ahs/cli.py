@@ -48,6 +48,13 @@ def _build_parser() -> argparse.ArgumentParser:
     from ahs.study.config import SIMULATORS
 
     sensors = preset_names()
+    # -q / -v on every command (ahs.progress): one parent parser that each command takes.
+    common = _Parser(add_help=False)
+    talk = common.add_mutually_exclusive_group()
+    talk.add_argument("-q", "--quiet", action="store_true",
+                      help="no progress on stderr, only warnings and errors (the result line on stdout stays)")
+    talk.add_argument("-v", "--verbose", action="store_true",
+                      help="more progress: every LM iteration and sampler checkpoint as a line")
     p = _Parser(prog="ahs", description="Analysis-by-synthesis hand modelling from depth sequences.")
     p.add_argument("--version", action="version", version=f"ahs {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -56,7 +63,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     m = sub.add_parser("model", help="the hand model")
     msub = m.add_subparsers(dest="model_command", required=True, parser_class=_Parser)
-    e = msub.add_parser("export", help="write control.ply and surface.ply (metres), with --gltf model.glb")
+    e = msub.add_parser("export", parents=[common], help="write control.ply and surface.ply (metres), with --gltf model.glb")
     e.add_argument("--out", required=True, type=Path, help="output folder")
     e.add_argument("--hand", default="left", choices=HANDS, help="%(choices)s (default %(default)s)")
     e.add_argument("--pose", default="rest", choices=POSES, help="%(choices)s (default %(default)s)")
@@ -66,11 +73,11 @@ def _build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gltf", action="store_true",
                    help="also write model.glb: the template rigged (binary glTF 2.0, one keyframe in --pose)")
     e.add_argument("--force", action="store_true", help=FORCE_HELP)
-    c = msub.add_parser("check", help="check surface.ply against an independent Loop subdivision")
+    c = msub.add_parser("check", parents=[common], help="check surface.ply against an independent Loop subdivision")
     c.add_argument("dir", type=Path, help="a folder written by 'ahs model export'")
     c.add_argument("--levels", type=int, default=5, help="igl.loop levels (default 5)")
 
-    s = sub.add_parser("simulate", help="write a simulated depth sequence with ground truth")
+    s = sub.add_parser("simulate", parents=[common], help="write a simulated depth sequence with ground truth")
     s.add_argument("--out", required=True, type=Path, help="output sequence folder")
     s.add_argument("--subject-seed", type=int, default=0, help="seed of the subject's hand shape")
     s.add_argument("--motion-seed", type=int, default=0, help="seed of the calibration motion")
@@ -97,12 +104,12 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="image size factor of the sensor preset, e.g. 0.5 for QVGA (reference simulator only; default 1)")
     s.add_argument("--force", action="store_true", help=FORCE_HELP)
 
-    g = sub.add_parser("segment", help="segment the hand in every frame of a sequence and save the masks")
+    g = sub.add_parser("segment", parents=[common], help="segment the hand in every frame of a sequence and save the masks")
     g.add_argument("seq", type=Path, help="a sequence folder (CONTRACT.md)")
     g.add_argument("--out", required=True, type=Path, help="folder for <stem>_mask.png and <stem>_overlay.png")
     g.add_argument("--force", action="store_true", help=FORCE_HELP)
 
-    f = sub.add_parser("fit", help="fit the hand model to a depth sequence (CONTRACT.md outputs)")
+    f = sub.add_parser("fit", parents=[common], help="fit the hand model to a depth sequence (CONTRACT.md outputs)")
     f.add_argument("seq", type=Path, help="a sequence folder (CONTRACT.md)")
     f.add_argument("--out", required=True, type=Path, help="the fit folder to write")
     f.add_argument("--method", default="correspondence", choices=METHODS,
@@ -113,10 +120,9 @@ def _build_parser() -> argparse.ArgumentParser:
     f.add_argument("--start", type=Path, default=None, metavar="FIT",
                    help="start from this earlier fit of the same sequence instead of the automatic "
                         "initialisation (with --method both: refine a correspondence fit)")
-    f.add_argument("--quiet", action="store_true", help="no progress lines")
     f.add_argument("--force", action="store_true", help=FORCE_HELP)
 
-    r = sub.add_parser("run", help="run (or resume) an experiment config")
+    r = sub.add_parser("run", parents=[common], help="run (or resume) an experiment config")
     r.add_argument("config", type=Path, help="an experiments/*.toml file")
     r.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the tasks on this Dask distributed scheduler (e.g. tcp://host:8786); "
@@ -130,14 +136,14 @@ def _build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting of the experiment (repeatable)")
 
-    rp = sub.add_parser("report", help="build a self-contained HTML report from study or fit outputs")
+    rp = sub.add_parser("report", parents=[common], help="build a self-contained HTML report from study or fit outputs")
     rp.add_argument("outputs", type=Path, nargs="+", help="study output folders (outputs/<name>) or fit folders")
     rp.add_argument("--out", type=Path, required=True, help="the report folder (index.html is written there)")
     rp.add_argument("--title", default=None, help="the report's title")
     rp.add_argument("--pdf", action="store_true", help="also print it to report.pdf (headless Chromium)")
     rp.add_argument("--force", action="store_true", help=FORCE_HELP)
 
-    sm = sub.add_parser("sample", help="sample the shape posterior of a fit (writes FIT/posterior/)")
+    sm = sub.add_parser("sample", parents=[common], help="sample the shape posterior of a fit (writes FIT/posterior/)")
     sm.add_argument("fit", type=Path, help="a fit folder written by 'ahs fit'")
     sm.add_argument("--steps", type=int, default=None, help="ensemble steps (default 4000: about 60 tau of the default posterior)")
     sm.add_argument("--walkers", type=int, default=None, help="walkers (default 32)")
@@ -149,12 +155,11 @@ def _build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--config", type=Path, default=None, help="a TOML file ([sampler], [likelihood])")
     sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override one setting, e.g. likelihood.frames=5 (repeatable)")
-    sm.add_argument("--quiet", action="store_true", help="no progress lines")
     sm.add_argument("--force", action="store_true", help="replace the fit's earlier posterior/")
 
     b = sub.add_parser("bench", help="speed measurements")
     bsub = b.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
-    br = bsub.add_parser("render", help="one render-and-compare frame-iteration against one BVH build")
+    br = bsub.add_parser("render", parents=[common], help="one render-and-compare frame-iteration against one BVH build")
     br.add_argument("--sensor", default="sr300", choices=sensors,
                     help="sensor preset of the simulated frame: %(choices)s (default %(default)s)")
     br.add_argument("--level", type=int, default=3, help="tessellation level of the rendered surface (default 3)")
@@ -166,11 +171,11 @@ def _build_parser() -> argparse.ArgumentParser:
                     help="Jacobian form timed (default auto: what the fitter uses at that resolution)")
     br.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
     br.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
-    bs = bsub.add_parser("sample", help="log-probability evaluations and effective samples per second")
+    bs = bsub.add_parser("sample", parents=[common], help="log-probability evaluations and effective samples per second")
     bs.add_argument("--steps", type=int, default=600, help="ensemble steps of the timed run (default 600)")
     bs.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
     bs.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
-    bf = bsub.add_parser("fit", help="a whole personalisation fit of a simulated sequence: time per stage and "
+    bf = bsub.add_parser("fit", parents=[common], help="a whole personalisation fit of a simulated sequence: time per stage and "
                                      "per LM iteration, and the accuracy reached")
     bf.add_argument("--frames", type=int, nargs="+", default=[15, 5], metavar="N",
                     help="frame counts, each simulated and fitted on its own, the larger first (default 15 5)")
@@ -188,7 +193,7 @@ def _build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
     bf.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs bench")
 
-    d = sub.add_parser("demo", help="the main job: experiments/quickstart.toml (simulate, fit, sample, report)")
+    d = sub.add_parser("demo", parents=[common], help="the main job: experiments/quickstart.toml (simulate, fit, sample, report)")
     d.add_argument("--outputs", type=Path, default=Path("outputs"), help="outputs root (default outputs/)")
     return p
 
@@ -400,6 +405,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if not args.debug:
         warnings.showwarning = _one_line_warning
+    from ahs import progress
+
+    # For this command (and its worker processes) only: main() called in a process
+    # that goes on (a notebook, the tests) leaves the level as it found it.
+    with progress.at_level(progress.QUIET if getattr(args, "quiet", False)
+                           else progress.VERBOSE if getattr(args, "verbose", False) else progress.NORMAL):
+        return _dispatch(args)
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     handlers = {
         ("model", "export"): _model_export,
         ("model", "check"): _model_check,

@@ -74,7 +74,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 __all__ = ["LMConfig", "LMResult", "column_norms2", "levenberg_marquardt", "solve_damped", "solve_damped_operator",
-           "print_progress"]
+           "print_progress", "format_progress"]
 
 
 @dataclass(frozen=True)
@@ -145,16 +145,19 @@ class LMResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def print_progress(entry: dict[str, Any]) -> None:
-    """Default progress line on stderr: iteration, energy, terms, damping, time."""
+def format_progress(entry: dict[str, Any]) -> str:
+    """One LM history entry as a line: iteration (+ accepted, - rejected), energy,
+    damping, time since the fit began, and the energy terms."""
     terms = " ".join(f"{k}={v:.4g}" for k, v in entry.get("terms", {}).items() if v)
     flag = "+" if entry.get("accepted") else "-"
-    print(
-        f"LM {entry['iteration']:3d}{flag} E={entry['energy']:.6g} mu={entry['mu']:.2e} "
-        f"t={entry['time_s']:.2f}s {terms}",
-        file=sys.stderr,
-        flush=True,
-    )
+    stage = f" {entry['stage']}" if "stage" in entry else ""
+    return (f"LM{stage} {entry['iteration']:3d}{flag} E={entry['energy']:.6g} mu={entry['mu']:.2e} "
+            f"t={entry['time_s']:.2f}s {terms}").rstrip()
+
+
+def print_progress(entry: dict[str, Any]) -> None:
+    """Default progress line on stderr (:func:`format_progress`)."""
+    print(format_progress(entry), file=sys.stderr, flush=True)
 
 
 def _point_blocks(J2: sp.csr_matrix, point_rows: np.ndarray, block: int) -> np.ndarray:

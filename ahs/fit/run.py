@@ -11,17 +11,16 @@ fit atomically (:mod:`ahs.fit.result`).
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ahs import progress
 from ahs.config import load_config, to_dict
 from ahs.errors import InputError
 from ahs.fit.correspondence import CorrespondenceConfig, CorrespondenceFitter
 from ahs.fit.init import InitConfig
-from ahs.fit.lm import print_progress
 from ahs.io.outputs import check_output
 from ahs.fit.render import RenderConfig, RenderFitter
 from ahs.fit.types import METHODS  # defined there (light) for the command line; ahs.fit.run.METHODS stays
@@ -96,8 +95,7 @@ def load_fit_config(path: str | Path | None = None, overrides: tuple[str, ...] |
 
 
 def _stage(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(f"ahs fit: {msg}", file=sys.stderr, flush=True)
+    progress.say(f"ahs fit: {msg}", quiet)
 
 
 def run_fit(
@@ -155,7 +153,7 @@ def run_fit(
         init, info = initialise(model, data, cfg.init, return_info=True)
     t2 = time.perf_counter()
     _stage(f"initialised (scale {init.kappa[0]:.3f}) in {t2 - t1:.1f} s", quiet)
-    cb = None if quiet else print_progress
+    cb, close_display = progress.lm_display("ahs fit", quiet)
     stages: dict[str, Any] = {}
     stage_params: dict[str, Any] = {}
     timings: dict[str, float] = {"prepare_s": t1 - t0, "init_s": t2 - t1}
@@ -165,7 +163,10 @@ def run_fit(
         stages["correspondence"] = record
     elif method in ("correspondence", "both"):
         _stage("correspondence fit (lifted LM)", quiet)
-        outcome = CorrespondenceFitter(cfg.correspondence, callback=cb).fit(model, data, params)
+        try:
+            outcome = CorrespondenceFitter(cfg.correspondence, callback=cb).fit(model, data, params)
+        finally:
+            close_display()
         params = outcome.params
     if method == "both" and "correspondence" not in stages:
         t_m = time.perf_counter()
@@ -178,7 +179,10 @@ def run_fit(
         _stage(f"render-and-compare refinement ({cfg.render.energy.stride}x stride, level "
                f"{cfg.render.energy.level} surface)", quiet)
         first = outcome
-        outcome = RenderFitter(cfg.render, callback=cb).fit(model, data, params)
+        try:
+            outcome = RenderFitter(cfg.render, callback=cb).fit(model, data, params)
+        finally:
+            close_display()
         if first is not None:
             outcome = dataclasses.replace(
                 outcome, history=first.history + outcome.history,

@@ -27,9 +27,9 @@ the mean sd of the face's vertices; libigl reads the file too).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -62,8 +62,9 @@ class PosteriorConfig:
 
 
 def _log(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(f"ahs sample: {msg}", file=sys.stderr, flush=True)
+    from ahs import progress
+
+    progress.say(f"ahs sample: {msg}", quiet)
 
 
 def find_map(log_post, ndim: int) -> np.ndarray:
@@ -226,7 +227,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     sd_l = np.sqrt(np.diag(cov_l))
     t2 = time.perf_counter()
     _log(f"MAP and Laplace in {t2 - t1:.1f} s; Laplace sd {np.array2string(sd_l, precision=4)}", quiet)
-    scfg = cfg.sampler
+    scfg = dataclasses.replace(cfg.sampler, progress=False) if quiet else cfg.sampler
     work.mkdir(exist_ok=True)
     chain = work / "chain.h5"
     if force and not chain.exists() and (out / "chain.h5").is_file():

@@ -37,7 +37,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -50,6 +49,7 @@ import h5py
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ahs import progress
 from ahs.errors import InputError
 
 __all__ = [
@@ -422,29 +422,37 @@ def run_sampler(
     if start > 0:
         initial = backend.get_last_sample()  # coords, log_prob and the saved random state
         if config.progress and progress_callback is None:
-            print(f"[ahs.infer] {path.name}: resuming at iteration {start}/{config.steps}",
-                  file=sys.stderr, flush=True)
+            progress.say(f"[ahs.infer] {path.name}: resuming at iteration {start}/{config.steps}")
     else:
         initial = _initial_state(wrapped, centre_v, scale_v, config)
 
     every = max(1, math.ceil(config.steps / 10))
+    # On a terminal a live bar (steps, acceptance, time left); the ~10 % checkpoint
+    # lines where there is none (a log file), or at -v.
+    live = progress.bar(config.steps, f"ahs sample {path.parent.name}", unit="step", initial=start) \
+        if config.progress and progress_callback is None else None
+    say = progress.detail if live is not None and live.shown else progress.say
     try:
         for i, _state in enumerate(sampler.sample(initial, iterations=remaining, progress=False,
                                                   skip_initial_state_check=start > 0), 1):
             it = start + i
+            if live is not None and (i % 10 == 0 or it == config.steps):
+                live.update(10 if i % 10 == 0 else i % 10,
+                            acceptance=f"{float(np.mean(sampler.acceptance_fraction)):.2f}")
             if it % every == 0 or it == config.steps:
                 flush()
                 if progress_callback is not None:
                     progress_callback(it, config.steps)
                 elif config.progress:
                     dt = time.perf_counter() - t0
-                    print(f"[ahs.infer] {path.name}: iteration {it}/{config.steps} "
-                          f"({100 * it / config.steps:.0f}%), acceptance "
-                          f"{float(np.mean(sampler.acceptance_fraction)):.2f}, "
-                          f"{i / dt if dt > 0 else float('inf'):.1f} it/s",
-                          file=sys.stderr, flush=True)
+                    say(f"[ahs.infer] {path.name}: iteration {it}/{config.steps} "
+                        f"({100 * it / config.steps:.0f}%), acceptance "
+                        f"{float(np.mean(sampler.acceptance_fraction)):.2f}, "
+                        f"{i / dt if dt > 0 else float('inf'):.1f} it/s")
     finally:
         flush()
+        if live is not None:
+            live.close()
     if wrapped.nan_count:
         warnings.warn(f"log_prob returned NaN at {wrapped.nan_count} of {wrapped.n_evals} points "
                       f"in this run of {path}; they were treated as -inf", RuntimeWarning,

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ahs import progress
 from ahs.errors import InputError
 from ahs.report import figures as fg
 from ahs.report.html import Report, Section
@@ -577,7 +578,6 @@ def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     ``outputs/<name>/report/`` unless ``report`` (default: the config's ``report``) is
     false.  Keyword arguments go to :func:`ahs.study.runner.run_experiment`; the
     returned summary gets ``"report"``, the HTML's path, when one was built."""
-    import sys
 
     from ahs.io.outputs import check_output
     from ahs.study.config import load_experiment
@@ -594,7 +594,7 @@ def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
         root = Path(summary["root"])
         # The study's own report folder, rebuilt on every run of its tree.
         index = build_report([root], root / "report", force=True)
-        print(f"ahs run: {root.name}: report in {index}", file=sys.stderr, flush=True)
+        progress.say(f"ahs run: {root.name}: report in {index}")
         summary = {**summary, "report": str(index)}
     summary.pop("report_wanted", None)
     return summary

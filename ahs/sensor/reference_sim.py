@@ -93,7 +93,6 @@ import dataclasses
 import functools
 import json
 import math
-import sys
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -566,8 +565,9 @@ def scaled_intrinsics(intr: Intrinsics, scale: float) -> Intrinsics:
 
 
 def _log(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(f"ahs simulate: {msg}", file=sys.stderr, flush=True)
+    from ahs import progress
+
+    progress.say(f"ahs simulate: {msg}", quiet)
 
 
 def _stub_ring(hand: ReferenceHand, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:

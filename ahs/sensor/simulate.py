@@ -19,7 +19,6 @@ Everything is deterministic for the seeds.
 from __future__ import annotations
 
 import dataclasses
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,8 +81,9 @@ class SimulationSpec:
 
 
 def _log(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(f"ahs simulate: {msg}", file=sys.stderr, flush=True)
+    from ahs import progress
+
+    progress.say(f"ahs simulate: {msg}", quiet)
 
 
 def simulate_sequence(out: str | Path, spec: SimulationSpec = SimulationSpec(), quiet: bool = False,

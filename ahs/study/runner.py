@@ -29,8 +29,6 @@ The training split of a study (``--set simulate.split=train``) goes to
 from __future__ import annotations
 
 import json
-import os
-import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
@@ -38,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ahs import progress
 from ahs.config import to_dict
 from ahs.errors import InputError
 from ahs.io.atomic import write_json
@@ -101,7 +100,7 @@ class SequenceSpec:
 
 
 def _log(msg: str) -> None:
-    print(f"ahs run: {msg}", file=sys.stderr, flush=True)
+    progress.say(f"ahs run: {msg}")
 
 
 _PREPARED = False
@@ -210,8 +209,9 @@ def make_executor(scheduler: str | None, n_tasks: int, jobs: int | None = None
         return ex, close
     try:
         from distributed import Client
-    except ImportError:  # pragma: no cover - dask is a dependency
-        raise InputError("--scheduler needs dask distributed (pip install 'dask[distributed]')") from None
+    except ImportError:  # an optional extra: only --scheduler needs it
+        raise InputError("--scheduler needs Dask distributed, which is not installed: "
+                         "pip install 'ahs[distributed]' (or 'dask[distributed]')") from None
     try:
         client = Client(scheduler, timeout="20s")
     except (OSError, TimeoutError, ValueError) as exc:
@@ -258,6 +258,9 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
     n_slots = slots or getattr(ex, "_max_workers", None) or getattr(ex, "ahs_slots", None) or len(pending)
     running: dict[Future, tuple[Task, float]] = {}
     error: BaseException | None = None
+    # On a terminal: tasks done of all, those running, the time left (tqdm's rate
+    # counts the tasks of this run only, not those reused).
+    live = progress.bar(n_total, "ahs run", unit="task", initial=n_reused)
     try:
         while pending or running:
             if error is None:
@@ -272,6 +275,7 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
                     alone = not running and len(ready) == 1
                     running[ex.submit(_run_task, t.fn, alone, t.kwargs)] = (t, time.perf_counter())
                     pending.remove(t)
+                    live.postfix(running=len(running))
             if not running:
                 if error is None and pending:
                     raise RuntimeError("task dependencies cannot be met: " + ", ".join(t.key for t in pending))
@@ -286,7 +290,9 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
                     continue
                 done.add(t.key)
                 _log(f"[{len(done)}/{n_total}] {t.key}: finished in {time.perf_counter() - t0:.0f} s")
+                live.update(1, running=len(running))
     finally:
+        live.close()
         if close is not None:
             close()
     if error is not None:

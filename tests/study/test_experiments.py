@@ -166,6 +166,20 @@ def test_the_same_study_through_a_dask_local_cluster_gives_the_same_results(smok
             assert b[k] == pytest.approx(a[k], rel=1e-9, abs=1e-12), (a["fit"], k)
 
 
+def test_scheduler_without_dask_is_one_line_naming_the_extra(monkeypatch):
+    """Dask is an optional extra (only --scheduler needs it): without it, one line."""
+    import sys
+
+    from ahs.errors import InputError
+    from ahs.study.runner import make_executor
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(InputError, match=r"--scheduler needs Dask distributed.*ahs\[distributed\]"):
+        make_executor("tcp://127.0.0.1:8786", 3)
+    ex, close = make_executor(None, 3, jobs=1)  # local studies do not need it
+    close()
+
+
 def test_the_quickstart_report_renders_in_headless_chromium(smoke_root):
     from ahs.report.browser import check_html, find_chromium
 
