@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from ahs.cli import main
+from ahs.errors import InputError
 from ahs.io.outputs import MARKER, read_marker
 
 QUICK_FIT = ["--quiet", "--set", "data.n_points=100",
@@ -190,6 +191,34 @@ def test_one_sampler_at_a_time(work, capsys):
         assert main(["sample", str(fit), *QUICK_SAMPLE]) == 2
     one_error(capsys, "another ahs process")
     assert not (fit / "posterior").exists()
+    assert not (fit / ".ahs-posterior.lock").exists()  # released: no stray file in the fit
+
+
+def test_a_lock_removed_by_its_last_holder_is_taken_afresh(tmp_path, monkeypatch):
+    """The lock-file race: a process that opened the file just before its holder removed
+    it must not believe it holds a lock on a file that is gone; it opens it again."""
+    from ahs.io import outputs
+    from ahs.io.outputs import exclusive_lock
+
+    path = tmp_path / ".ahs-x.lock"
+    real_open, calls = os.open, []
+
+    def open_then_lose_it(p, flags, mode=0o777):
+        fd = real_open(p, flags, mode)
+        calls.append(fd)
+        if len(calls) == 1:  # the holder finishes between our open and our flock
+            os.unlink(p)
+        return fd
+
+    monkeypatch.setattr(outputs.os, "open", open_then_lose_it)
+    with exclusive_lock(path, "x"):
+        assert len(calls) == 2 and path.exists()
+        assert os.stat(path).st_ino == os.fstat(calls[1]).st_ino
+        monkeypatch.setattr(outputs.os, "open", real_open)
+        with pytest.raises(InputError, match="another ahs process"):
+            with exclusive_lock(path, "x"):
+                pass
+    assert not path.exists()
 
 
 def test_a_refit_of_a_fit_with_a_posterior_needs_force_and_keeps_nothing_stale(work, capsys):

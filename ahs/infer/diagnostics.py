@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 from typing import Any, NamedTuple
@@ -38,6 +38,7 @@ __all__ = [
     "integrated_autocorr_time",
     "summary",
     "to_inference_data",
+    "Variable",
     "write_netcdf",
 ]
 
@@ -228,30 +229,89 @@ def summary(run: SamplerRun, diag: Diagnostics, names: Sequence[str] | None = No
             "nan_count": int(run.nan_count), "n_log_prob_evals": int(run.n_log_prob_evals)}
 
 
-def to_inference_data(run: SamplerRun, diag: Diagnostics, names: Sequence[str] | None = None) -> Any:
-    """ArviZ InferenceData of the post-burn-in (unthinned) chain, walkers as chains.
+@dataclass(frozen=True)
+class Variable:
+    """One variable of :func:`to_inference_data` beyond the sampled parameters.
 
-    posterior: one variable per parameter, (chain=walkers, draw=iterations - burn_in);
-    sample_stats: ``lp`` with the same shape.  ``draw`` coordinates are the stored
-    iteration numbers (starting at ``burn_in``); the posterior group's attrs record
-    the source file, iterations, burn_in, thin, tau_max, long_enough (0/1) and seed.
+    Attributes:
+        values: (draws, walkers, *extra) over the kept steps
+            (``chain[burn_in::thin]``), step first as :attr:`SamplerRun.chain`.
+        dims: the names of the extra dimensions (e.g. ``("bone",)``).
+        coords: dimension name -> labels, for each extra dimension.
+        attrs: netCDF attributes (``units``, ``long_name``, ``description``, CF style).
+    """
+
+    values: NDArray[Any]
+    dims: tuple[str, ...] = ()
+    coords: dict[str, Sequence[Any]] = field(default_factory=dict)
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+
+def to_inference_data(run: SamplerRun, diag: Diagnostics, names: Sequence[str] | None = None, *,
+                      parameter_attrs: dict[str, dict[str, Any]] | None = None,
+                      derived: dict[str, Variable] | None = None,
+                      log_likelihood: dict[str, Variable] | None = None,
+                      attrs: dict[str, Any] | None = None) -> Any:
+    """ArviZ InferenceData of the draws :func:`posterior_samples` gives (burn-in
+    dropped, every ``thin``-th step), walkers as chains: the draws that the summary's
+    numbers come from (``chain.h5`` keeps every step).
+
+    posterior: one variable per parameter, (chain=walkers, draw=kept steps),
+    with ``parameter_attrs`` (units, description) on each, and the ``derived``
+    variables (functions of the parameters, e.g. bone lengths in mm) beside them;
+    log_likelihood: the ``log_likelihood`` variables (ArviZ's group for LOO / WAIC),
+    when given; sample_stats: ``lp`` (the log posterior density the sampler used) with
+    the same shape.  ``draw`` coordinates are the steps' iteration numbers
+    (``burn_in``, ``burn_in + thin``, ...).  The posterior group's attrs record the
+    sampler, the source file, iterations, burn_in, thin, tau_max, long_enough (0/1),
+    seed, and ``attrs``.
     """
     az = _arviz()
     labels = _names(run, names)
-    post = run.chain[diag.burn_in:]
-    draws = np.arange(diag.burn_in, run.iterations)
-    attrs = {"sampler": "emcee.EnsembleSampler (stretch move)", "emcee_version": emcee.__version__,
-             "source": str(run.path), "iterations": int(run.iterations),
-             "burn_in": int(diag.burn_in), "thin": int(diag.thin),
-             "tau_max": float(diag.tau_max), "long_enough": int(diag.long_enough),
-             "seed": int(run.seed)}
+    post = run.chain[diag.burn_in::diag.thin]
+    n_draws = post.shape[0]
+    draws = np.arange(diag.burn_in, run.iterations, diag.thin)
+    meta = {"sampler": "emcee.EnsembleSampler (stretch move)", "emcee_version": emcee.__version__,
+            "source": str(run.path), "iterations": int(run.iterations),
+            "burn_in": int(diag.burn_in), "thin": int(diag.thin),
+            "tau_max": float(diag.tau_max), "long_enough": int(diag.long_enough),
+            "seed": int(run.seed), "walkers_as_chains": "each emcee walker is one ArviZ chain"}
+    meta.update(attrs or {})
+    posterior = {name: np.ascontiguousarray(post[:, :, d].T) for d, name in enumerate(labels)}
+    dims: dict[str, list[str]] = {}
+    coords: dict[str, Any] = {"draw": draws}
+
+    def add(target: dict[str, Any], extra: dict[str, Variable] | None) -> None:
+        for name, var in (extra or {}).items():
+            v = np.asarray(var.values)
+            if v.shape[:2] != (n_draws, run.walkers) or v.ndim != 2 + len(var.dims):
+                raise ValueError(f"{name}: shape {v.shape}, expected ({n_draws}, {run.walkers}) + "
+                                 f"{len(var.dims)} extra dimensions")
+            target[name] = np.ascontiguousarray(np.swapaxes(v, 0, 1))
+            if var.dims:
+                dims[name] = list(var.dims)
+                coords.update({d: list(c) for d, c in var.coords.items()})
+
+    add(posterior, derived)
+    ll: dict[str, Any] = {}
+    add(ll, log_likelihood)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="More chains")
         idata = az.from_dict(
-            posterior={name: np.ascontiguousarray(post[:, :, d].T) for d, name in enumerate(labels)},
-            sample_stats={"lp": np.ascontiguousarray(run.log_prob[diag.burn_in:].T)},
-            coords={"draw": draws})
-    idata.posterior.attrs.update(attrs)  # on the group: kept by every ArviZ 0.2x netCDF writer
+            posterior=posterior,
+            log_likelihood=ll or None,
+            sample_stats={"lp": np.ascontiguousarray(run.log_prob[diag.burn_in::diag.thin].T)},
+            coords=coords, dims=dims)
+    for name, a in (parameter_attrs or {}).items():
+        if name in idata.posterior:
+            idata.posterior[name].attrs.update(a)
+    for group, extra in (("posterior", derived), ("log_likelihood", log_likelihood)):
+        for name, var in (extra or {}).items():
+            getattr(idata, group)[name].attrs.update(var.attrs)
+    idata.sample_stats["lp"].attrs.update(
+        {"long_name": "log posterior density", "units": "1",
+         "description": "the log density the sampler used (log-likelihood + log prior, up to a constant)"})
+    idata.posterior.attrs.update(meta)  # on the group: kept by every ArviZ 0.2x netCDF writer
     return idata
 
 

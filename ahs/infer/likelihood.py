@@ -129,6 +129,8 @@ class PointLikelihood:
         self.J = np.concatenate(J)  # (N, d)
         self.second = np.concatenate(H2)  # (N, d) diagonal second derivatives (for the error check)
         self.w = np.concatenate(wts)  # (N,)
+        #: (F' + 1,) where each likelihood frame's rows start in r0 / J / w (its points).
+        self.frame_starts = np.cumsum([0] + [len(w) for w in wts])
 
     @property
     def n_data(self) -> int:
@@ -143,6 +145,18 @@ class PointLikelihood:
         R = self.residuals(Z)
         x = (R / self.cfg.sigma) ** 2
         return -self.cfg.temperature * (np.log1p(x) @ self.w)
+
+    def log_likelihood_frames(self, Z: np.ndarray, chunk: int = 2048) -> np.ndarray:
+        """(n, F') each likelihood frame's share of :meth:`log_likelihood` (they sum to
+        it), for Z (n, d); in chunks of ``chunk`` rows of Z, so that a whole chain fits
+        in memory (n x points per chunk)."""
+        Z = np.atleast_2d(np.asarray(Z, dtype=np.float64))
+        out = np.empty((len(Z), len(self.frame_starts) - 1))
+        for a in range(0, len(Z), chunk):
+            x = (self.residuals(Z[a:a + chunk]) / self.cfg.sigma) ** 2
+            per_point = np.log1p(x) * self.w
+            out[a:a + chunk] = -self.cfg.temperature * np.add.reduceat(per_point, self.frame_starts[:-1], axis=1)
+        return out
 
     def gauss_newton(self, z: np.ndarray) -> np.ndarray:
         """(d, d) Gauss-Newton Hessian of ``-log L`` at z (Cauchy IRLS weights)."""

@@ -13,7 +13,9 @@ Stages (each announced on stderr):
    the outputs:
 
 ``posterior/chain.h5`` (the chain, emcee's HDF5 layout in its default group ``mcmc``),
-``posterior.nc`` (ArviZ InferenceData),
+``posterior.nc`` (ArviZ InferenceData of the summary's draws: the log-factors, every
+bone's length and the derived lengths in mm, with units and descriptions; with the
+points likelihood a ``log_likelihood`` group, one value per frame),
 ``summary.json`` (per parameter and per derived quantity: mean, sd, 5/50/95 %
 quantiles, tau, ESS, R-hat; ``bone_lengths_mm``: every bone of ``result.json`` with
 mean, sd and its 5/25/50/75/95 % quantiles in mm (CONTRACT.md), and
@@ -65,6 +67,71 @@ def _log(msg: str, quiet: bool) -> None:
     from ahs import progress
 
     progress.say(f"ahs sample: {msg}", quiet)
+
+
+#: What each sampled parameter is (posterior.nc attributes; ahs.infer.shape_space).
+PARAMETER_MEANING = {
+    "scale": "the global isotropic scale kappa_0",
+    "digit1": "the length scales of the thumb's three bones, together",
+    "digit2": "the length scales of the index finger's phalanges, together",
+    "digit3": "the length scales of the middle finger's phalanges, together",
+    "digit4": "the length scales of the ring finger's phalanges, together",
+    "digit5": "the length scales of the little finger's phalanges, together",
+    "palm": "the length scales of the four metacarpals, together",
+}
+#: The derived lengths of summary.json's ``quantities`` (posterior.nc ``length``).
+QUANTITY_MEANING = {
+    "digit1_mm": "thumb length: the sum of its bones' lengths",
+    "digit2_mm": "index finger length: the sum of its phalanges' lengths",
+    "digit3_mm": "middle finger length: the sum of its phalanges' lengths",
+    "digit4_mm": "ring finger length: the sum of its phalanges' lengths",
+    "digit5_mm": "little finger length: the sum of its phalanges' lengths",
+    "palm_mm": "palm length: the mean length of the four metacarpals",
+}
+
+
+def _inference_data(run: Any, diag: Any, space: ShapeSpace, lik: Any, bone_names: list[str], fit: Any,
+                    cfg: PosteriorConfig) -> Any:
+    """posterior.nc: the sampled log-factors, every bone's length and the derived lengths
+    in mm for every draw, and (points likelihood) each frame's log-likelihood."""
+    from ahs import __version__
+    from ahs.infer.diagnostics import Variable, to_inference_data
+
+    post = run.chain[diag.burn_in::diag.thin]  # (draws, walkers, 7): the summary's draws
+    shape = post.shape[:2]
+    Z = post.reshape(-1, post.shape[-1])
+    lengths = space.bone_lengths_mm(Z)
+    derived = {
+        "bone_length": Variable(
+            lengths.reshape(shape + (len(bone_names),)).astype(np.float32), ("bone",), {"bone": bone_names},
+            {"units": "mm", "long_name": "bone length",
+             "description": "each bone of result.json (same names): the rest skeleton's joint-to-joint length "
+                            "for the draw's shape"}),
+        "length": Variable(
+            quantities_from_lengths(lengths, bone_names).reshape(shape + (len(QUANTITY_NAMES),)).astype(np.float32),
+            ("quantity",), {"quantity": list(QUANTITY_NAMES)},
+            {"units": "mm", "long_name": "digit and palm lengths",
+             "description": "; ".join(f"{k}: {v}" for k, v in QUANTITY_MEANING.items())}),
+    }
+    ll = None
+    if hasattr(lik, "log_likelihood_frames"):
+        stems = [fit.stems[f] for f in lik.frame_ids]
+        ll = {"depth": Variable(
+            lik.log_likelihood_frames(Z).reshape(shape + (len(stems),)).astype(np.float32), ("frame",),
+            {"frame": stems},
+            {"units": "1", "long_name": "log-likelihood of each frame's depth points",
+             "description": f"{cfg.likelihood.kind} likelihood at temperature {cfg.likelihood.temperature:g}, "
+                            "up to a constant per frame (the Cauchy kernel's normalisation); summed over the "
+                            "frames it is the log-likelihood the sampler used (ahs.infer.likelihood)"})}
+    meaning = {name: {"units": "1", "long_name": f"log-factor: {PARAMETER_MEANING[name]}",
+                      "description": f"natural log of the factor on {PARAMETER_MEANING[name]}, relative to the "
+                                     "fit (0 is the fitted hand)"} for name in NAMES}
+    attrs = {"created_by": f"ahs {__version__}", "fit": str(fit.path), "likelihood": cfg.likelihood.kind,
+             "temperature": float(cfg.likelihood.temperature),
+             "prior": "independent Gaussians on the group log-factors (ahs.infer.shape_space)",
+             "frames": json.dumps([fit.stems[f] for f in lik.frame_ids])}
+    return to_inference_data(run, diag, NAMES, parameter_attrs=meaning, derived=derived, log_likelihood=ll,
+                             attrs=attrs)
 
 
 def find_map(log_post, ndim: int) -> np.ndarray:
@@ -198,7 +265,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
 
     from ahs.fit.data import prepare_data
     from ahs.fit.run import DataConfig
-    from ahs.infer.diagnostics import diagnose, posterior_samples, summary, to_inference_data, write_netcdf
+    from ahs.infer.diagnostics import diagnose, posterior_samples, summary, write_netcdf
     from ahs.infer.sampler import ChainFileError, run_sampler
     from ahs.io.atomic import atomic_dir, write_json
     from ahs.model.hand import load_hand
@@ -282,7 +349,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     if hasattr(lik, "linearisation_error"):
         doc["likelihood"]["linearisation_error_at_3sd"] = lik.linearisation_error(3 * sd_l)
     doc["timings"] = {"setup_s": t1 - t0, "map_laplace_s": t2 - t1, "sampling_s": t3 - t2}
-    idata = to_inference_data(run, diag, NAMES)
+    idata = _inference_data(run, diag, space, lik, bone_names, fit, cfg)
     if (fit.path / "result.json").read_bytes() != result_bytes:
         raise InputError("the fit changed while its posterior was sampled; sample it again",
                          fit.path / "result.json")

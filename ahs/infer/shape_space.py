@@ -121,10 +121,18 @@ class ShapeSpace:
         return X + self.fit.instance[f]
 
     def bone_lengths_mm(self, z: np.ndarray) -> np.ndarray:
-        """(B,) bone lengths for z (7,), mm; for z (n, 7): (n, B)."""
+        """(B,) bone lengths for z (7,), mm; for z (n, 7): (n, B).
+
+        One z: the rest skeleton's joints (:func:`ahs.model.kinematics.joint_positions`).
+        Many: bone b's length is ``kappa_0 kappa_{1+b}`` times a constant (the
+        kinematics scale each bone's offset by both), so ``L(z) = L(0) exp(G z)_0
+        exp(G z)_{1+b}`` exactly, for a whole chain at once (tests check it against
+        the joints).
+        """
         z = np.asarray(z, dtype=np.float64)
         if z.ndim == 2:
-            return np.stack([self.bone_lengths_mm(zi) for zi in z]) if len(z) else np.zeros((0, self.model.n_bones))
+            E = np.exp(z @ self.G.T)  # (n, 1 + B)
+            return self.bone_lengths_mm(np.zeros(self.ndim))[None, :] * E[:, :1] * E[:, 1:]
         h, t = kin.joint_positions(self.model.skeleton, kin.identity_pose(self.model.n_bones), self.kappa(z))
         return 1e3 * np.linalg.norm(t.points - h.points, axis=1)
 

@@ -252,16 +252,33 @@ def check_file_output(path: str | Path, fmt: str, force: bool = False, option: s
 @contextlib.contextmanager
 def exclusive_lock(path: str | Path, what: str) -> Iterator[None]:
     """Hold an exclusive advisory lock on the file ``path`` (created if missing) for the
-    block; another holder makes it a one-line error instead of two writers racing."""
+    block; another holder makes it a one-line error instead of two writers racing.
+
+    The file is removed when the block ends (no stray file is left in an output
+    folder).  Removing a lock file races with a process that opened it just before:
+    it would then hold a lock on a file no longer there.  So a lock is only taken as
+    held once ``path`` still names the locked file; otherwise the open is retried.
+    """
     import fcntl
 
     path = Path(path)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            os.close(fd)
             raise InputError(f"another ahs process is writing {what}; wait for it to finish", path.parent) from None
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)  # the holder before us removed it: lock the new one
+    try:
         yield
     finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
         os.close(fd)

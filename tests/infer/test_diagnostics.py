@@ -13,6 +13,7 @@ from ahs.infer import (
     SamplerRun,
     diagnose,
     integrated_autocorr_time,
+    posterior_samples,
     summary,
     to_inference_data,
     write_netcdf,
@@ -102,7 +103,9 @@ def test_inference_data_netcdf_round_trip(tmp_path: Path) -> None:
     run = fake_run(ar1([0.9, 0.5, 0.0], 400, 8, seed=5), names=("kappa", "scale", "z"))
     diag = diagnose(run)
     idata = to_inference_data(run, diag, names=run.names)
-    draws = 400 - diag.burn_in
+    kept = run.chain[diag.burn_in::diag.thin]
+    draws = len(kept)
+    assert diag.thin > 1 and draws == len(posterior_samples(run, diag)) // 8  # the summary's draws
     assert idata.posterior["kappa"].shape == (8, draws)
     assert idata.sample_stats["lp"].shape == (8, draws)
     out = write_netcdf(idata, tmp_path / "posterior.nc")
@@ -110,6 +113,7 @@ def test_inference_data_netcdf_round_trip(tmp_path: Path) -> None:
     back = az.from_netcdf(out)
     for d, name in enumerate(run.names):
         assert back.posterior[name].shape == (8, draws)
-        np.testing.assert_array_equal(back.posterior[name].values, run.chain[diag.burn_in:, :, d].T)
+        np.testing.assert_array_equal(back.posterior[name].values, kept[:, :, d].T)
     assert int(back.posterior["draw"][0]) == diag.burn_in
-    assert back.posterior.attrs["burn_in"] == diag.burn_in
+    assert int(back.posterior["draw"][1]) == diag.burn_in + diag.thin
+    assert back.posterior.attrs["burn_in"] == diag.burn_in and back.posterior.attrs["thin"] == diag.thin
