@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
 import tomllib
+import zipfile
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,32 +49,82 @@ def test_a_checkout_uses_its_own_folders():
     assert shipped_dir("experiments") == REPO / "experiments"
 
 
-def test_the_wheel_ships_scenes_and_experiments_and_finds_them(tmp_path):
-    """A plain (non-editable) wheel carries scenes/ and experiments/ inside the package,
-    and an installed ahs run from an unrelated folder finds them there."""
-    import subprocess
-    import sys
-    import zipfile
-
-    wheels = tmp_path / "wheels"
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    """The project's wheel, built as ``pip install .`` builds it (isolated build)."""
+    wheels = tmp_path_factory.mktemp("wheels")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(REPO)],
                    check=True, capture_output=True)
     (whl,) = wheels.glob("ahs-*.whl")
-    names = set(zipfile.ZipFile(whl).namelist())
+    return whl
+
+
+def _clean_env(**extra: str) -> dict[str, str]:
+    drop = ("AHS_SCENES", "PYTHONPATH", "VIRTUAL_ENV", "AHS_VERBOSITY")
+    return {k: v for k, v in os.environ.items() if k not in drop} | extra
+
+
+def test_the_wheel_ships_scenes_and_experiments_and_finds_them(wheel, tmp_path):
+    """A plain (non-editable) wheel carries scenes/ and experiments/ inside the package,
+    and an installed ahs run from an unrelated folder finds them there."""
+    names = set(zipfile.ZipFile(wheel).namelist())
     for folder in ("scenes", "experiments"):
         for f in (REPO / folder).iterdir():
             if f.suffix in (".xml", ".toml"):
                 assert f"ahs/{folder}/{f.name}" in names, f
     site = tmp_path / "site"
-    zipfile.ZipFile(whl).extractall(site)
+    zipfile.ZipFile(wheel).extractall(site)
     work = tmp_path / "elsewhere"
     work.mkdir()
     code = ("import ahs, ahs.resources as r; from ahs.sensor.presets import load_preset; "
             "from ahs.report.mesh_render import preview_scene_path; "
             "print(ahs.__file__); print(r.shipped_dir('experiments') / 'quickstart.toml'); "
             "print(load_preset('kinect_v2').intrinsics.width); print(preview_scene_path())")
-    env = {k: v for k, v in __import__("os").environ.items() if k != "AHS_SCENES"} | {"PYTHONPATH": str(site)}
-    out = subprocess.run([sys.executable, "-c", code], cwd=work, env=env, capture_output=True, text=True,
-                         check=True).stdout.split("\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=work, env=_clean_env(PYTHONPATH=str(site)),
+                         capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[0].startswith(str(site)) and Path(out[1]).is_file() and str(site) in out[1]
     assert out[2] == "512" and out[3].startswith(str(site))
+
+
+def test_a_fresh_virtual_environment_runs_every_command_from_an_unrelated_folder(wheel, tmp_path):
+    """The issue's check: a new venv with the wheel installed (its console script, no
+    checkout on the path) simulates, fits, samples and reports from a folder that is not
+    the repository.  The dependencies come from this environment's site-packages (a
+    .pth file; no package index is reached), the ahs package only from the wheel."""
+    import sysconfig
+    import venv
+
+    env_dir = tmp_path / "venv"
+    venv.EnvBuilder(with_pip=False).create(env_dir)
+    py = env_dir / "bin" / "python"
+    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    (Path(site) / "ahs-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    # --ignore-installed: this environment's own (editable) ahs is visible through the
+    # .pth, and must be neither used nor touched.
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-index", "--no-deps", "--ignore-installed",
+                    str(wheel)], check=True, capture_output=True, env=_clean_env())
+    ahs = env_dir / "bin" / "ahs"
+    assert ahs.is_file()
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+
+    def run(*argv: str) -> str:
+        r = subprocess.run([str(ahs), *argv, "-q"], cwd=work, env=_clean_env(), capture_output=True, text=True,
+                           timeout=600)
+        assert r.returncode == 0, (argv, r.stderr[-2000:])
+        return r.stdout
+
+    where = subprocess.run([str(py), "-c", "import ahs; print(ahs.__file__)"], cwd=work, env=_clean_env(),
+                           capture_output=True, text=True, check=True).stdout.strip()
+    assert where.startswith(site), where  # the wheel's ahs, not the checkout's
+    run("simulate", "--out", "seq", "--frames", "2", "--sensor", "kinect_v2")
+    run("fit", "seq", "--out", "fit", "--set", "data.n_points=80", "--set",
+        "correspondence.stages=[{name='pose', unknowns=['theta', 'corr'], max_iterations=2}]")
+    run("sample", "fit", "--steps", "60", "--walkers", "16")
+    out = run("report", "fit", "--out", "report")
+    for f in ("seq/intrinsics.json", "fit/result.json", "fit/model.glb", "fit/posterior/summary.json",
+              "report/index.html"):
+        assert (work / f).is_file(), f
+    assert "index.html" in out
+    assert "data:image/png" in (work / "report" / "index.html").read_text()
