@@ -140,6 +140,10 @@ def run_fit(
     seq = read_sequence(seq_path)
     data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed, frames=cfg.data.frames)
     model = load_hand(data.handedness, cfg.model.surface)
+    if method in ("render", "both"):
+        from ahs.sensor.variant import ensure_variant
+
+        ensure_variant()  # a Dr.Jit that cannot run (old LLVM, no GPU) is one line before any work
     t1 = time.perf_counter()
     first, record = _start_outcome(start, method, data, model) if start is not None else (None, None)
     which = "" if cfg.data.frames == "all" else f" ({cfg.data.frames} frames only)"

@@ -632,11 +632,11 @@ def simulate_reference_sequence(out: str | Path, spec: ReferenceSpec = Reference
     ring_c, ring_dir, ring_w, ring_r = _stub_ring(hand, rest)
 
     hand_mm = np.linalg.norm(tails0[hand.bone("finger3-3.L")] - heads0[hand.bone("wrist.L")]) * 1e3
+    renderer = DepthRenderer(intr)  # first: a Dr.Jit that cannot run is one line, before any progress
     _log(f"reference hand, subject {spec.subject_seed} (size {subject.global_scale:.2f}, wrist to middle tip "
          f"{hand_mm:.0f} mm), {spec.frames} frames, {preset.name} {intr.width}x{intr.height}, noise {noise.name}",
          quiet)
 
-    renderer = DepthRenderer(intr)
     stems = keyframe_stems(spec.frames, spec.frame_step)
     depth = np.zeros((spec.frames, intr.height, intr.width))
     clean = np.zeros_like(depth)

@@ -110,10 +110,10 @@ def simulate_sequence(out: str | Path, spec: SimulationSpec = SimulationSpec(), 
     poses = calibration_motion(model, spec.frames, spec.motion_seed, distance, kappa=shaped.kappa,
                                skeleton=shaped.skeleton)
     tess = model.tessellation(spec.density)
+    renderer = DepthRenderer(intr)  # first: a Dr.Jit that cannot run is one line, before any progress
     _log(f"subject {spec.subject_seed} ({subject['sex']}, hand length {subject['hand_length_mm']:.0f} mm), "
          f"{spec.frames} frames, {preset.name} {intr.width}x{intr.height}, noise {noise.name}", quiet)
 
-    renderer = DepthRenderer(intr)
     first = kin.pose_vertices(shaped.skeleton, t.weights, shaped.vertices, poses[0], shaped.kappa).points
     renderer.add_mesh("hand", tess.W @ first, tess.triangles)
     if spec.background == "wall":

@@ -83,6 +83,8 @@ def ensure_variant(requested: str | None = None) -> str:
                          "DRJIT_LIBLLVM_PATH)")
             raise InputError(f"Mitsuba variant {name!r} was requested but {what}; "
                              f"unset {ENV_VAR} or set it to 'llvm' to use the CPU")
+        if backend == dr.JitBackend.LLVM:
+            check_llvm(tuple(dr.detail.llvm_version()))
         current = mi.variant()
         if current is not None and current != name:
             # Someone set a variant outside this module (e.g. a notebook); respect it
@@ -92,6 +94,21 @@ def ensure_variant(requested: str | None = None) -> str:
         mi.set_variant(name)
         _chosen = name
         return name
+
+
+#: The oldest LLVM Dr.Jit 1.5's CPU backend works with (FACTS.md: with 15, every kernel
+#: with a min or max aborts the whole process, with no Python exception to catch).
+MIN_LLVM = 16
+
+
+def check_llvm(version: tuple[int, ...]) -> None:
+    """One line (InputError) when the LLVM that Dr.Jit loaded is older than
+    :data:`MIN_LLVM`, saying how to get a newer one, before any kernel can abort."""
+    if version and version[0] < MIN_LLVM:
+        raise InputError(
+            f"Dr.Jit loaded LLVM {'.'.join(map(str, version))}, and its CPU backend needs LLVM >= {MIN_LLVM} "
+            "(older ones abort the process): install a newer one (Debian: apt-get install libllvm19; "
+            "scripts/setup.sh does it) or set DRJIT_LIBLLVM_PATH to its libLLVM.so")
 
 
 def active_variant() -> str | None:

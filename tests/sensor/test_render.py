@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -373,3 +376,25 @@ def test_forearm_and_background_meshes():
     assert table[-1].all() and not table[0].any()
     up = np.broadcast_to([0.0, -1.0, 0.0], out.normal[table].shape)
     np.testing.assert_allclose(out.normal[table], up, atol=1e-5)
+
+
+def test_an_old_llvm_is_one_line_saying_how_to_fix_it(tmp_path):
+    """Dr.Jit on LLVM < 16 aborts the process at the first min/max kernel; ahs stops
+    before that with one line (here with the machine's own LLVM 15, where it has one)."""
+    from ahs.errors import InputError
+    from ahs.sensor.variant import check_llvm
+
+    check_llvm((19, 1, 7))
+    check_llvm(())  # unknown: Dr.Jit decides
+    with pytest.raises(InputError, match=r"LLVM 15\.0\.7.*needs LLVM >= 16.*libllvm19.*DRJIT_LIBLLVM_PATH"):
+        check_llvm((15, 0, 7))
+    old = [p for p in ("/lib/x86_64-linux-gnu/libLLVM-15.so.1", "/usr/lib/x86_64-linux-gnu/libLLVM-15.so.1")
+           if os.path.exists(p)]
+    if not old:
+        pytest.skip("no LLVM 15 on this machine to load")
+    e = {k: v for k, v in os.environ.items() if k != "AHS_VARIANT"} | {"DRJIT_LIBLLVM_PATH": old[0]}
+    r = subprocess.run([sys.executable, "-m", "ahs.cli", "simulate", "--out", str(tmp_path / "s"), "--frames", "1"],
+                       capture_output=True, text=True, env=e, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and "Dr.Jit loaded LLVM 15" in r.stderr
+    assert not (tmp_path / "s").exists()
