@@ -201,3 +201,22 @@ def test_the_report_is_one_html_file_that_needs_nothing_else(outputs):
     assert images, "no embedded figure"
     external = [s for s in parser.srcs if s.startswith(("http:", "https:", "//"))]
     assert not external, external
+
+
+def test_the_fit_report_shows_the_hand_in_3d_coloured_by_its_posterior_sd(outputs):
+    import base64
+    import re
+
+    from ahs.io.ply import read_ply
+
+    fit, rep = outputs
+    html = (rep / "index.html").read_text()
+    (data,) = re.findall(r'ahsMeshView\("[^"]+", (\{.*?\})\);</script>', html)
+    d = json.loads(data)
+    sd = read_ply(fit / "posterior" / "surface_sd.ply")
+    assert d["n"] == len(sd.vertices)
+    idx = np.frombuffer(base64.b64decode(d["indices"]), "<u4").reshape(-1, 3)
+    assert np.array_equal(idx, sd.faces)
+    colours = np.frombuffer(base64.b64decode(d["colours"]), np.uint8).reshape(-1, 3)
+    assert len(np.unique(colours, axis=0)) > 10  # coloured by the sd, not one colour
+    assert "posterior standard deviation" in html

@@ -157,7 +157,9 @@ def _run_chromium(args: list[str], timeout_s: float) -> subprocess.CompletedProc
                f"--user-data-dir={profile}", "--no-first-run", "--no-default-browser-check",
                "--disable-extensions", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--mute-audio",
-               "--hide-scrollbars", *args]
+               "--hide-scrollbars",
+               # WebGL on the CPU (SwiftShader): the reports' 3D views draw in screenshots and PDFs
+               "--use-angle=swiftshader", "--enable-unsafe-swiftshader", *args]
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
                                   env={**os.environ, "HOME": profile})

@@ -263,9 +263,42 @@ def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = Non
     seq = _sequence_of(fit_dir, doc)
     mesh_renders(sec, {_method(doc.get("method", "")): fit_dir},
                  truth if truth is not None else (seq / "gt" / "rest.ply" if seq else None))
+    hand_view(sec, fit_dir)
     convergence(sec, {fit_dir.name: fit_dir})
     if (fit_dir / "posterior" / "summary.json").is_file():
         posterior_section(sec.section(f"Shape posterior of {fit_dir.name}"), fit_dir)
+
+
+def hand_view(sec: Section, fit_dir: Path) -> None:
+    """The personalised rest surface in an interactive 3D view: coloured by the
+    posterior sd of the surface (``posterior/surface_sd.ply``) where the fit has been
+    sampled, else plain (``rest.ply``)."""
+    from ahs.io.ply import read_ply
+    from ahs.report.viewer import colour_bar_css, mesh_view_data, sd_colours
+
+    sd_path = fit_dir / "posterior" / "surface_sd.ply"
+    try:
+        if sd_path.is_file():
+            ply = read_ply(sd_path)
+            sd = ply.scalars.get("quality")
+            if sd is None:
+                raise InputError("no vertex quality (the posterior sd)", sd_path)
+            colours, top = sd_colours(sd)
+            sec.mesh_view(mesh_view_data(ply.vertices, ply.faces, colours),
+                          caption=f"The personalised rest surface of {fit_dir.name} (the posterior mean), coloured "
+                                  f"by the posterior standard deviation of each surface point (mm, viridis, "
+                                  f"0 to the 99th percentile {top:.2f} mm): where the data leave the shape "
+                                  "least certain.",
+                          alt="interactive 3D view of the personalised hand coloured by its posterior sd",
+                          legend=(colour_bar_css("viridis"), "0 mm", f"{top:.2f} mm"))
+        elif (fit_dir / "rest.ply").is_file():
+            ply = read_ply(fit_dir / "rest.ply")
+            sec.mesh_view(mesh_view_data(ply.vertices, ply.faces),
+                          caption=f"The personalised rest surface of {fit_dir.name} (rest.ply); sample the fit "
+                                  "(ahs sample) to see its posterior sd on it.",
+                          alt="interactive 3D view of the personalised hand")
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read the fitted surface ({exc})", fit_dir) from None
 
 
 # -- study kinds ---------------------------------------------------------------------------------

@@ -96,6 +96,14 @@ pre { overflow-x: auto; margin: 0.5rem 0 0.2rem; padding: 0.6rem 0.8rem;
       background: #f3f5f7; border-radius: 4px; font-size: 0.84rem; line-height: 1.4;
       font-family: ui-monospace, SFMono-Regular, Menlo, Consolas, "Liberation Mono",
                    monospace; }
+.mesh-view canvas { display: none; width: 100%; max-width: 640px; aspect-ratio: 4 / 3;
+                    margin: 0 auto; border: 1px solid #dfe2e6; border-radius: 4px;
+                    cursor: grab; touch-action: none; }
+.mesh-view .live canvas { display: block; }
+.mesh-view .live .no-webgl { display: none; }
+.mesh-view .legend { font-size: 0.85rem; color: #2b2f33; margin: 0.4rem auto 0; }
+.mesh-view .legend .bar { display: inline-block; width: 12em; height: 0.8em;
+                          vertical-align: middle; margin: 0 0.5em; border: 1px solid #c9ced4; }
 @media print {
   body { max-width: none; padding: 0; font-size: 11pt; }
   nav#contents { break-after: page; }
@@ -180,6 +188,15 @@ class _Table:
     caption: str
     formats: tuple[str, ...]  # one float format spec per column
     numeric: tuple[bool, ...]  # column holds only numbers (right-aligned header)
+
+
+@dataclass(frozen=True)
+class _MeshView:
+    anchor: str
+    data: dict  # ahs.report.viewer.mesh_view_data
+    caption: str
+    alt: str
+    legend: tuple[str, str, str] | None  # (CSS gradient, low label, high label)
 
 
 @dataclass(frozen=True)
@@ -322,6 +339,26 @@ class Section:
         self._blocks.append(_Figure(anchor, data, caption, alt, width, height))
         return anchor
 
+    def mesh_view(self, data: dict[str, Any], caption: str, alt: str,
+                  legend: tuple[str, str, str] | None = None, anchor: str | None = None) -> str:
+        """Add a numbered figure that is an interactive 3D view of a mesh (WebGL, in the
+        page: :mod:`ahs.report.viewer`); return its anchor id.
+
+        Args:
+            data: :func:`ahs.report.viewer.mesh_view_data` of the mesh.
+            caption: required plain text ("drag to turn ..." is added).
+            alt: required text alternative (the canvas's label).
+            legend: (CSS gradient, label at its left, label at its right), or None.
+        """
+        caption = _require_text(caption, "figure caption")
+        alt = _require_text(alt, "figure alt text")
+        if not isinstance(data, dict) or not {"n", "positions", "colours", "indices"} <= set(data):
+            raise ValueError("mesh_view needs ahs.report.viewer.mesh_view_data(...)")
+        anchor = self._report._claim(anchor, "fig")
+        self._blocks.append(_MeshView(anchor, data, caption, alt, legend))
+        self._report._has_mesh_view = True
+        return anchor
+
     def details(self, summary: str, preformatted_text: Any, open: bool = False) -> None:
         """Add a collapsible block of preformatted text (configs, versions).
 
@@ -365,6 +402,9 @@ class Section:
             elif isinstance(block, _Figure):
                 counters.figure += 1
                 out.append(_render_figure(block, counters.figure))
+            elif isinstance(block, _MeshView):
+                counters.figure += 1
+                out.append(_render_mesh_view(block, counters.figure))
             elif isinstance(block, _Details):
                 attr = " open" if block.open else ""
                 out.append(f"<details{attr}><summary>{_esc(block.summary)}</summary>"
@@ -428,6 +468,23 @@ def _render_figure(f: _Figure, number: int) -> str:
             f"</figcaption></figure>")
 
 
+def _render_mesh_view(m: _MeshView, number: int) -> str:
+    from ahs.report.viewer import view_script
+
+    canvas = f"{m.anchor}-canvas"
+    legend = ""
+    if m.legend is not None:
+        grad, lo, hi = m.legend
+        legend = (f'<div class="legend">{_esc(lo)}<span class="bar" style="background: {_esc(grad)}"></span>'
+                  f"{_esc(hi)}</div>")
+    return (f'<figure id="{m.anchor}" class="mesh-view"><div class="stage">'
+            f'<canvas id="{canvas}" width="960" height="720" role="img" aria-label="{_esc(m.alt)}"></canvas>'
+            f'<p class="no-webgl">(An interactive 3D view: it needs JavaScript and WebGL.)</p></div>{legend}'
+            f'<figcaption><span class="label">Figure {number}.</span> {_esc(m.caption)} '
+            f"Drag to turn, the wheel to zoom, double click to reset.</figcaption></figure>"
+            + view_script(canvas, m.data))
+
+
 class Report:
     """A self-contained HTML report: a title, a table of contents and sections.
 
@@ -443,6 +500,7 @@ class Report:
     def __init__(self, title: str, subtitle: str | None = None) -> None:
         self.title = _require_text(title, "report title")
         self.subtitle = None if subtitle is None else _require_text(subtitle, "report subtitle")
+        self._has_mesh_view = False
         self._sections: list[Section] = []
         self._ids: set[str] = set(_RESERVED_IDS)
         self._auto = {"fig": 0, "tab": 0}
@@ -510,6 +568,12 @@ class Report:
             '<meta name="generator" content="ahs.report">',
             f"<title>{_esc(self.title)}</title>",
             f"<style>\n{_CSS}\n</style>",
+        ]
+        if self._has_mesh_view:
+            from ahs.report.viewer import VIEWER_JS
+
+            out.append(f"<script>{VIEWER_JS}</script>")
+        out += [
             "</head>",
             '<body id="top">',
             f"<header><h1>{_esc(self.title)}</h1>",
