@@ -144,6 +144,11 @@ class RenderEnergyConfig:
             ray hits is up to rebuild_px old).  0 rebuilds at every evaluation.
         min_cosine: floor of the incidence cosine that turns a depth difference into a
             distance along the observed normal (see the depth term).
+        max_data_angle_deg: observed hand pixels whose surface normal (from the
+            observed depth) is more than this from the ray are left out of the depth
+            and points terms (they still count as hand for the silhouette term); 90
+            keeps every one.  See :class:`ahs.fit.run.DataConfig` ``max_normal_angle_deg``
+            for why grazing depth is left out.
         lambda_depth, lambda_points, lambda_silhouette: term weights.
         points_equivalent: each frame's data counts as this many independent points
             (see the module docstring); 0 disables the normalisation (weight 1 per pixel).
@@ -160,6 +165,7 @@ class RenderEnergyConfig:
     silhouette_band: float = 0.0
     rebuild_px: float = 0.25
     min_cosine: float = 0.3
+    max_data_angle_deg: float = 90.0
     lambda_depth: float = 1.0
     lambda_points: float = 1.0
     lambda_silhouette: float = 1.0
@@ -175,6 +181,8 @@ class RenderEnergyConfig:
             raise ValueError(f"kernel must be 'cauchy', 'geman_mcclure' or 'l2', got {self.kernel!r}")
         if not 0 < self.min_cosine <= 1:
             raise ValueError(f"min_cosine must be in (0, 1], got {self.min_cosine}")
+        if not 10.0 <= self.max_data_angle_deg <= 90.0:
+            raise ValueError(f"max_data_angle_deg must be between 10 and 90, got {self.max_data_angle_deg}")
         if not self.rebuild_px >= 0:
             raise ValueError(f"rebuild_px must be >= 0, got {self.rebuild_px}")
         for name in ("sigma_depth", "truncation", "sigma_px"):
@@ -198,6 +206,8 @@ class FrameTarget:
         weight: the frame's data weight (``points_equivalent / n_observed``).
         cosine: (H', W') ``|n . d|`` of the observed surface normal n (from the depth,
             smoothed) and the unit ray d, clipped to [``min_cosine``, 1]; 1 off the hand.
+        data: (H', W') bool, the hand pixels of the depth and points terms: ``hand``
+            less those steeper than ``max_data_angle_deg``.
     """
 
     depth: np.ndarray
@@ -206,12 +216,14 @@ class FrameTarget:
     nearest: np.ndarray
     weight: float
     cosine: np.ndarray
+    data: np.ndarray
 
 
 def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
     """Observed depth, hand mask, points and silhouette distance maps of every frame."""
     intr, k = data.intrinsics, cfg.stride
     rays = ray_directions(intr, k)
+    steep = float(np.cos(np.radians(cfg.max_data_angle_deg)))
     out = []
     for fr in data.frames:
         z = np.asarray(fr.depth, dtype=np.float64)
@@ -219,7 +231,9 @@ def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
         full &= ~flying_pixels(z, full)
         zs = z[::k, ::k]
         hand = full[::k, ::k]
-        n_obs = int(hand.sum())
+        cos = _cosines(z, full, intr, k)
+        use = hand & (cos >= steep) if cfg.max_data_angle_deg < 90.0 else hand  # NaN: not kept
+        n_obs = int(use.sum())
         if full.any():
             _, ind = ndimage.distance_transform_edt(~full, return_indices=True)
             near = np.stack([ind[1][::k, ::k], ind[0][::k, ::k]], axis=-1).astype(np.float64)
@@ -230,13 +244,14 @@ def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
         else:
             w = 1.0
         out.append(FrameTarget(zs, hand, rays * zs[..., None], near, float(w),
-                               _cosines(z, full, intr, k, cfg.min_cosine)))
+                               np.where(np.isnan(cos), 1.0, np.clip(cos, cfg.min_cosine, 1.0)), use))
     return out
 
 
-def _cosines(z: np.ndarray, hand: np.ndarray, intr: Intrinsics, k: int, floor: float) -> np.ndarray:
+def _cosines(z: np.ndarray, hand: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
     """``|n . d|`` per strided pixel from the observed depth (Gaussian-smoothed inside the
-    hand, sigma 1.5 px, so that sensor noise does not tilt the normals)."""
+    hand, sigma 1.5 px, so that sensor noise does not tilt the normals); 1 off the hand,
+    NaN on the hand where no normal is defined (a discontinuity within the hand)."""
     from ahs.sensor.camera import normals_from_depth
 
     if not hand.any():
@@ -249,7 +264,7 @@ def _cosines(z: np.ndarray, hand: np.ndarray, intr: Intrinsics, k: int, floor: f
     d = ray_directions(intr, 1)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     cos = np.abs(np.einsum("hwc,hwc->hw", np.nan_to_num(n), d))
-    cos = np.where(valid, np.clip(cos, floor, 1.0), 1.0)
+    cos = np.where(valid, cos, np.where(hand, np.nan, 1.0))
     return cos[::k, ::k]
 
 
@@ -690,7 +705,7 @@ class RenderProblem:
         rendered = np.zeros(n_rays, bool)
         rendered[vj.ray] = True
         both = hand[vj.ray]
-        d_sel = np.flatnonzero(both)
+        d_sel = np.flatnonzero(both & tg.data.ravel()[vj.ray])
         # Points the rendering misses (work on the observed pixels only, not the image).
         obs = self._observed_index(f)
         miss = obs[~rendered[obs]]
@@ -717,14 +732,14 @@ class RenderProblem:
             "d_ray": vj.ray[d_sel], "d_sel": d_sel, "d_tri": vj.triangle[d_sel], "d_bary": vj.bary[d_sel],
             "p_pts": pts, "p_tri": I, "p_bary": bary,
             "s_tri": vj.triangle[s_sel], "s_bary": vj.bary[s_sel], "s_target": target,
-            "n_rendered": int(len(vj.ray)), "n_observed": int(hand.sum()),
+            "n_rendered": int(len(vj.ray)), "n_observed": int(tg.data.sum()),
         }
 
     def _observed_index(self, f: int) -> np.ndarray:
-        """Flat indices of frame f's observed hand pixels (cached)."""
+        """Flat indices of frame f's observed hand pixels of the data terms (cached)."""
         hit = self._obs_index.get(f)
         if hit is None:
-            hit = np.flatnonzero(self.targets[f].hand.ravel())
+            hit = np.flatnonzero(self.targets[f].data.ravel())
             self._obs_index[f] = hit
         return hit
 

@@ -43,14 +43,32 @@ class DataConfig:
             The two halves of a sequence give two independent fits of one hand
             (``split_half`` studies, :mod:`ahs.study`); see
             :func:`ahs.fit.data.select_frames`.
+        max_normal_angle_deg: a pixel is left out of the fitted points where the depth
+            changes towards a neighbour faster than a surface inclined at this angle to
+            the ray would make it (:func:`ahs.sensor.camera.normals_from_depth`): a
+            discontinuity, or a grazing or very noisy measurement.  Grazing depth is
+            biased inwards on convex surfaces by any lateral blur or jitter of the
+            sensor (``E[z(u + d)] = z(u) + z'' s^2 / 2``, and ``z''`` grows as
+            ``1 / cos^3`` towards a silhouette).  Measured: a correspondence fit
+            started at the true parameters of training subject 101 (template
+            simulator, Kinect v2) drifted to a rest model 0.9 % too small (0.322 mm)
+            at 80; at 70 / 60 it stayed within 0.5 / 0.1 % (0.259 / 0.233 mm).  From
+            the automatic initialisation the 60 limit helped that subject (0.344 ->
+            0.259 mm) but hurt reference-simulator subjects 103 and 105 (0.618 ->
+            0.800, 0.559 -> 0.631 mm: the sides of the fingers carry shape), so the
+            default stays at 80.
     """
 
     n_points: int = 500
     seed: int = 0
     frames: str = "all"
+    max_normal_angle_deg: float = 80.0
 
     def __post_init__(self) -> None:
         from ahs.fit.data import FRAME_SELECTIONS
+
+        if not 10.0 <= self.max_normal_angle_deg <= 89.0:
+            raise ValueError(f"max_normal_angle_deg must be between 10 and 89, got {self.max_normal_angle_deg}")
 
         if not 50 <= self.n_points <= 20000:
             raise ValueError(f"n_points must be between 50 and 20000, got {self.n_points}")
@@ -138,7 +156,8 @@ def run_fit(
     # Everything about the input is checked before the first progress line, so bad
     # input gives one line only; skipped frames are announced by the readers' warnings.
     seq = read_sequence(seq_path)
-    data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed, frames=cfg.data.frames)
+    data = prepare_data(seq, n_points=cfg.data.n_points, seed=cfg.data.seed, frames=cfg.data.frames,
+                        max_normal_angle_deg=cfg.data.max_normal_angle_deg)
     model = load_hand(data.handedness, cfg.model.surface)
     if method in ("render", "both"):
         from ahs.sensor.variant import ensure_variant

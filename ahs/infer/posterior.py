@@ -274,7 +274,8 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     work = fit.path / ".ahs-posterior.partial"
     dcfg = fit.config.get("data", {})
     n_points = int(dcfg.get("n_points", DataConfig().n_points))  # every fit records its own
-    data = prepare_data(seq, n_points=n_points, seed=int(dcfg.get("seed", 0)), frames=str(dcfg.get("frames", "all")))
+    data = prepare_data(seq, n_points=n_points, seed=int(dcfg.get("seed", 0)), frames=str(dcfg.get("frames", "all")),
+                        max_normal_angle_deg=float(dcfg.get("max_normal_angle_deg", DataConfig().max_normal_angle_deg)))
     if data.stems != fit.stems:
         raise InputError(f"the sequence's frames {list(data.stems)} are not the fitted ones {list(fit.stems)}",
                          seq)

@@ -196,3 +196,22 @@ def test_frame_without_depth_is_listed_as_skipped(seq, tmp_path):
         d = prepare_data(out, n_points=300)
     assert d.stems == ("000", "002")
     assert d.skipped == (("001", "no depth measurement (all pixels are 0)"),)
+
+
+def test_max_normal_angle_leaves_out_grazing_points(seq, data):
+    """Points where the depth slopes faster (along either image axis) than a surface
+    inclined at the limit to the ray would make it are not fitted: every kept normal
+    is within the angle that two such slopes give, 1 / sqrt(1 + 2 tan^2), and the
+    default limit keeps steeper ones."""
+    tight = prepare_data(seq, n_points=800, seed=0, max_normal_angle_deg=60.0)
+    bound = 1.0 / np.sqrt(1.0 + 2.0 * np.tan(np.radians(60.0)) ** 2)
+    for fr, ft in zip(data.frames, tight.frames):
+        d = ft.points / np.linalg.norm(ft.points, axis=1, keepdims=True)  # the rays
+        cos = np.abs(np.einsum("ij,ij->i", ft.normals, d))
+        assert cos.min() >= bound - 0.02  # (the rays are not quite the optical axis)
+        cos_all = np.abs(np.einsum("ij,ij->i", fr.normals, fr.points / np.linalg.norm(fr.points, axis=1)[:, None]))
+        assert cos_all.min() < bound - 0.05 and np.median(cos) > np.median(cos_all)
+    from ahs.fit.run import DataConfig
+
+    with pytest.raises(ValueError, match="max_normal_angle_deg"):
+        DataConfig(max_normal_angle_deg=95.0)

@@ -191,3 +191,20 @@ def test_matrix_free_operator_equals_the_explicit_jacobian(problem, monkeypatch)
     exact = np.asarray(J.multiply(J).sum(axis=0)).ravel()
     est = op["jtj_diag"]
     assert np.allclose(est, exact, rtol=1e-9, atol=1e-12 * exact.max())  # small frames: exact
+
+
+def test_max_data_angle_leaves_grazing_pixels_out_of_the_data_terms(case):
+    """With max_data_angle_deg the depth and points terms see only the observed hand
+    pixels that face the camera closely enough; the silhouette term's hand is unchanged."""
+    from ahs.fit.render_energy import frame_targets
+
+    data = case[1]
+    every = frame_targets(data, RenderEnergyConfig())
+    facing = frame_targets(data, RenderEnergyConfig(max_data_angle_deg=60.0))
+    for a, b in zip(every, facing):
+        assert np.array_equal(a.data, a.hand) and np.array_equal(b.hand, a.hand)
+        assert np.all(b.data <= b.hand) and b.data.sum() < a.data.sum()
+        assert np.all(b.cosine[b.data] >= 0.5)  # cos 60
+        assert b.weight > a.weight  # a frame still counts as points_equivalent points
+    with pytest.raises(ValueError, match="max_data_angle_deg"):
+        RenderEnergyConfig(max_data_angle_deg=5.0)
