@@ -55,8 +55,10 @@ class DataConfig:
             at 80; at 70 / 60 it stayed within 0.5 / 0.1 % (0.259 / 0.233 mm).  From
             the automatic initialisation the 60 limit helped that subject (0.344 ->
             0.259 mm) but hurt reference-simulator subjects 103 and 105 (0.618 ->
-            0.800, 0.559 -> 0.631 mm: the sides of the fingers carry shape), so the
-            default stays at 80.
+            0.800, 0.559 -> 0.631 mm), and at 70 subject 103 still lost (0.729 mm,
+            worse than its best-scaled template's 0.677): there the fit at 80 is not
+            small (global scale 0.960 -> 0.969 at 70, overshooting), so the default
+            stays at 80.
     """
 
     n_points: int = 500
