@@ -232,6 +232,7 @@ def posterior_section(sec: Section, fit_dir: Path) -> None:
                        caption=(f"Posterior sd of the rest surface of {fit_dir.name} per vertex, from "
                                 f"{lo:.2f} mm (dark) to {hi:.2f} mm (bright), viridis colour map; "
                                 f"mean {float(np.mean(sd)):.2f} mm."), alt="surface sd")
+            hand_view(sec, fit_dir)
 
 
 def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = None,
@@ -263,9 +264,11 @@ def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = Non
     seq = _sequence_of(fit_dir, doc)
     mesh_renders(sec, {_method(doc.get("method", "")): fit_dir},
                  truth if truth is not None else (seq / "gt" / "rest.ply" if seq else None))
-    hand_view(sec, fit_dir)
+    sampled = (fit_dir / "posterior" / "summary.json").is_file()
+    if not sampled:  # with a posterior, its section shows the view coloured by the sd
+        hand_view(sec, fit_dir)
     convergence(sec, {fit_dir.name: fit_dir})
-    if (fit_dir / "posterior" / "summary.json").is_file():
+    if sampled:
         posterior_section(sec.section(f"Shape posterior of {fit_dir.name}"), fit_dir)
 
 

@@ -219,6 +219,15 @@ def test_a_report_combines_a_study_and_a_single_fit(smoke_root, tmp_path):
     html = index.read_text()
     assert "Study fit_comparison" in html and "Fit s201_left_sensor_f3_render" in html
     assert html.count("<figure") >= 8 and "Configurations and versions" in html
+    # The fit (not sampled) shows its rest surface in the 3D view, plain.
+    assert html.count("ahsMeshView(\"") == 1 and "to see its posterior sd on it" in html
+
+
+def test_the_quickstart_report_shows_the_sampled_hand_in_3d(smoke_root):
+    _smoke(REPO / "experiments" / "quickstart.toml", smoke_root)
+    html = (smoke_root / "quickstart_smoke" / "report" / "index.html").read_text()
+    assert html.count("function ahsMeshView") == 1
+    assert html.count("ahsMeshView(\"") >= 1 and "coloured by the posterior standard deviation" in html
 
 
 def test_fit_start_refuses_a_fit_it_cannot_continue(smoke_root, tmp_path, capsys):
