@@ -70,10 +70,13 @@ def live(stream: TextIO | None = None) -> bool:
     return level() >= NORMAL and bool(getattr(s, "isatty", lambda: False)())
 
 
-_OPEN: list[Any] = []  # the open tqdm bars of this process (write through them)
+_OPEN: list[Any] = []  # the open tqdm bars (write through them)
+_OWNER = [os.getpid()]  # the process that opened them: a forked worker inherits the list, not the bars
 
 
 def _write(line: str) -> None:
+    if _OPEN and _OWNER[0] != os.getpid():  # a study worker forked while a bar was open
+        _OPEN.clear()
     if _OPEN:
         from tqdm import tqdm
 
@@ -112,6 +115,9 @@ class Bar:
 
             self._bar = tqdm(total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr,
                              dynamic_ncols=True, leave=False)
+            if _OWNER[0] != os.getpid():
+                _OPEN.clear()
+                _OWNER[0] = os.getpid()
             _OPEN.append(self._bar)
 
     @property
@@ -128,6 +134,11 @@ class Bar:
     def describe(self, desc: str) -> None:
         if self._bar is not None:
             self._bar.set_description_str(desc, refresh=True)
+
+    def refresh(self) -> None:
+        """Redraw now (the elapsed time ticks while nothing is counted)."""
+        if self._bar is not None:
+            self._bar.refresh()
 
     def postfix(self, **postfix: Any) -> None:
         if self._bar is not None:

@@ -153,3 +153,14 @@ def test_quiet_simulate_says_nothing_on_stderr(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ahs.cli", "simulate", "--out", str(tmp_path / "t"), "--frames", "1"],
                        capture_output=True, text=True)
     assert "ahs simulate: frame 1/1" in r.stderr
+
+
+def test_a_forked_worker_does_not_draw_its_parents_bar(level, monkeypatch, capsys):
+    """A study worker forked while the runner's bar is open inherits the list of open
+    bars but not the bar: its lines go straight to stderr."""
+    level(progress.NORMAL)
+    monkeypatch.setattr(progress, "_OPEN", [object()])  # the parent's bar, as a forked child sees it
+    monkeypatch.setattr(progress, "_OWNER", [-1])  # opened by another process
+    progress.say("ahs sample: warning: short chain")
+    assert capsys.readouterr().err == "ahs sample: warning: short chain\n"
+    assert progress._OPEN == []

@@ -275,12 +275,17 @@ def run_tasks(tasks: list[Task], executor: Executor | None = None, force: bool =
                     alone = not running and len(ready) == 1
                     running[ex.submit(_run_task, t.fn, alone, t.kwargs)] = (t, time.perf_counter())
                     pending.remove(t)
+                    progress.detail(f"ahs run: {t.key}: started")
                     live.postfix(running=len(running))
             if not running:
                 if error is None and pending:
                     raise RuntimeError("task dependencies cannot be met: " + ", ".join(t.key for t in pending))
                 break
-            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            # On a terminal the display ticks every second while a long task runs.
+            finished, _ = wait(list(running), timeout=1.0 if live.shown else None, return_when=FIRST_COMPLETED)
+            if not finished:
+                live.refresh()
+                continue
             for fut in finished:
                 t, t0 = running.pop(fut)
                 exc = fut.exception()
