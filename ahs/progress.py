@@ -74,10 +74,16 @@ _OPEN: list[Any] = []  # the open tqdm bars (write through them)
 _OWNER = [os.getpid()]  # the process that opened them: a forked worker inherits the list, not the bars
 
 
-def _write(line: str) -> None:
-    if _OPEN and _OWNER[0] != os.getpid():  # a study worker forked while a bar was open
+def _open_bars() -> list[Any]:
+    """This process's open bars (a study worker forked while a bar was open starts with none)."""
+    if _OWNER[0] != os.getpid():
         _OPEN.clear()
-    if _OPEN:
+        _OWNER[0] = os.getpid()
+    return _OPEN
+
+
+def _write(line: str) -> None:
+    if _open_bars():
         from tqdm import tqdm
 
         tqdm.write(line, file=sys.stderr)
@@ -115,10 +121,7 @@ class Bar:
 
             self._bar = tqdm(total=total, desc=desc, unit=unit, initial=initial, file=sys.stderr,
                              dynamic_ncols=True, leave=False)
-            if _OWNER[0] != os.getpid():
-                _OPEN.clear()
-                _OWNER[0] = os.getpid()
-            _OPEN.append(self._bar)
+            _open_bars().append(self._bar)
 
     @property
     def shown(self) -> bool:

@@ -944,8 +944,8 @@ class Problem:
 
     def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
                    rows: list, cols_out: list, vals: list) -> None:
-        """Model-to-data rows of frame f (into ``r_out``, (n_samples, 2), and the COO lists): for every surface sample that projects outside
-        the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
+        """Model-to-data rows of frame f (into ``r_out``, (n_samples, 2), and the COO
+        lists): for every surface sample that projects outside the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
         centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
         number of samples; so the frame's energy is lambda_m2d times the mean squared
         pixel distance of its samples outside the silhouette.  Samples over an observed

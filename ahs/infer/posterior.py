@@ -90,17 +90,19 @@ QUANTITY_MEANING = {
 }
 
 
-def _inference_data(run: Any, diag: Any, space: ShapeSpace, lik: Any, bone_names: list[str], fit: Any,
-                    cfg: PosteriorConfig) -> Any:
+def _inference_data(run: Any, diag: Any, flat: np.ndarray, lengths: np.ndarray, quantities: np.ndarray,
+                    lik: Any, bone_names: list[str], fit: Any, cfg: PosteriorConfig) -> Any:
     """posterior.nc: the sampled log-factors, every bone's length and the derived lengths
-    in mm for every draw, and (points likelihood) each frame's log-likelihood."""
+    in mm for every draw, and (points likelihood) each frame's log-likelihood.
+
+    ``flat`` (n, 7) are the summary's draws (:func:`ahs.infer.diagnostics.posterior_samples`,
+    step-major: ``chain[burn_in::thin]`` flattened), ``lengths`` (n, B) and
+    ``quantities`` (n, 6) their bone and derived lengths in mm."""
     from ahs import __version__
     from ahs.infer.diagnostics import Variable, to_inference_data
 
-    post = run.chain[diag.burn_in::diag.thin]  # (draws, walkers, 7): the summary's draws
-    shape = post.shape[:2]
-    Z = post.reshape(-1, post.shape[-1])
-    lengths = space.bone_lengths_mm(Z)
+    shape = (len(flat) // run.walkers, run.walkers)  # (draws, walkers)
+    stems = [fit.stems[f] for f in lik.frame_ids]
     derived = {
         "bone_length": Variable(
             lengths.reshape(shape + (len(bone_names),)).astype(np.float32), ("bone",), {"bone": bone_names},
@@ -108,16 +110,15 @@ def _inference_data(run: Any, diag: Any, space: ShapeSpace, lik: Any, bone_names
              "description": "each bone of result.json (same names): the rest skeleton's joint-to-joint length "
                             "for the draw's shape"}),
         "length": Variable(
-            quantities_from_lengths(lengths, bone_names).reshape(shape + (len(QUANTITY_NAMES),)).astype(np.float32),
+            quantities.reshape(shape + (len(QUANTITY_NAMES),)).astype(np.float32),
             ("quantity",), {"quantity": list(QUANTITY_NAMES)},
             {"units": "mm", "long_name": "digit and palm lengths",
              "description": "; ".join(f"{k}: {v}" for k, v in QUANTITY_MEANING.items())}),
     }
     ll = None
     if hasattr(lik, "log_likelihood_frames"):
-        stems = [fit.stems[f] for f in lik.frame_ids]
         ll = {"depth": Variable(
-            lik.log_likelihood_frames(Z).reshape(shape + (len(stems),)).astype(np.float32), ("frame",),
+            lik.log_likelihood_frames(flat).reshape(shape + (len(stems),)).astype(np.float32), ("frame",),
             {"frame": stems},
             {"units": "1", "long_name": "log-likelihood of each frame's depth points",
              "description": f"{cfg.likelihood.kind} likelihood at temperature {cfg.likelihood.temperature:g}, "
@@ -129,7 +130,7 @@ def _inference_data(run: Any, diag: Any, space: ShapeSpace, lik: Any, bone_names
     attrs = {"created_by": f"ahs {__version__}", "fit": str(fit.path), "likelihood": cfg.likelihood.kind,
              "temperature": float(cfg.likelihood.temperature),
              "prior": "independent Gaussians on the group log-factors (ahs.infer.shape_space)",
-             "frames": json.dumps([fit.stems[f] for f in lik.frame_ids])}
+             "frames": json.dumps(stems)}
     return to_inference_data(run, diag, NAMES, parameter_attrs=meaning, derived=derived, log_likelihood=ll,
                              attrs=attrs)
 
@@ -350,7 +351,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     if hasattr(lik, "linearisation_error"):
         doc["likelihood"]["linearisation_error_at_3sd"] = lik.linearisation_error(3 * sd_l)
     doc["timings"] = {"setup_s": t1 - t0, "map_laplace_s": t2 - t1, "sampling_s": t3 - t2}
-    idata = _inference_data(run, diag, space, lik, bone_names, fit, cfg)
+    idata = _inference_data(run, diag, flat, len_mcmc, q_mcmc, lik, bone_names, fit, cfg)
     if (fit.path / "result.json").read_bytes() != result_bytes:
         raise InputError("the fit changed while its posterior was sampled; sample it again",
                          fit.path / "result.json")

@@ -232,7 +232,7 @@ def posterior_section(sec: Section, fit_dir: Path) -> None:
                        caption=(f"Posterior sd of the rest surface of {fit_dir.name} per vertex, from "
                                 f"{lo:.2f} mm (dark) to {hi:.2f} mm (bright), viridis colour map; "
                                 f"mean {float(np.mean(sd)):.2f} mm."), alt="surface sd")
-            hand_view(sec, fit_dir)
+            hand_view(sec, fit_dir, (m.vertices, m.faces), np.asarray(sd))
 
 
 def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = None,
@@ -272,22 +272,18 @@ def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = Non
         posterior_section(sec.section(f"Shape posterior of {fit_dir.name}"), fit_dir)
 
 
-def hand_view(sec: Section, fit_dir: Path) -> None:
-    """The personalised rest surface in an interactive 3D view: coloured by the
-    posterior sd of the surface (``posterior/surface_sd.ply``) where the fit has been
-    sampled, else plain (``rest.ply``)."""
+def hand_view(sec: Section, fit_dir: Path, mesh: tuple[np.ndarray, np.ndarray] | None = None,
+              sd: np.ndarray | None = None) -> None:
+    """The personalised rest surface in an interactive 3D view: ``mesh`` (the posterior
+    mean surface of ``posterior/surface_sd.ply``, as :func:`posterior_section` read it)
+    coloured by its posterior ``sd`` (mm, per vertex), or without them ``rest.ply`` plain."""
     from ahs.io.ply import read_ply
     from ahs.report.viewer import colour_bar_css, mesh_view_data, sd_colours
 
-    sd_path = fit_dir / "posterior" / "surface_sd.ply"
     try:
-        if sd_path.is_file():
-            ply = read_ply(sd_path)
-            sd = ply.scalars.get("quality")
-            if sd is None:
-                raise InputError("no vertex quality (the posterior sd)", sd_path)
+        if mesh is not None and sd is not None:
             colours, top = sd_colours(sd)
-            sec.mesh_view(mesh_view_data(ply.vertices, ply.faces, colours),
+            sec.mesh_view(mesh_view_data(*mesh, colours),
                           caption=f"The personalised rest surface of {fit_dir.name} (the posterior mean), coloured "
                                   f"by the posterior standard deviation of each surface point (mm, viridis, "
                                   f"0 to the 99th percentile {top:.2f} mm): where the data leave the shape "

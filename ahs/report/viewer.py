@@ -62,13 +62,14 @@ def mesh_view_data(vertices: npt.ArrayLike, faces: npt.ArrayLike, colours: npt.A
 def sd_colours(values: npt.ArrayLike, top: float | None = None, cmap: str = "viridis"
                ) -> tuple[np.ndarray, float]:
     """(V, 3) uint8 sRGB colours of ``values`` on a matplotlib colormap from 0 to ``top``
-    (default: the 99th percentile), and that ``top``; matplotlib's maps are sRGB."""
-    import matplotlib
+    (default: the 99th percentile), and that ``top``
+    (:func:`ahs.report.figures.sequential_colours` on that scale, as bytes)."""
+    from ahs.report.figures import sequential_colours
 
     v = np.asarray(values, dtype=np.float64)
     top = float(np.percentile(v, 99)) if top is None else float(top)
     top = max(top, 1e-12)
-    rgb = matplotlib.colormaps[cmap](np.clip(v / top, 0.0, 1.0))[:, :3]
+    rgb, _, _ = sequential_colours(v, cmap, limits=(0.0, top))
     return np.round(255 * rgb).astype(np.uint8), top
 
 
