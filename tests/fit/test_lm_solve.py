@@ -255,7 +255,7 @@ def test_a_small_dense_system_is_solved_by_dense_cholesky_with_the_same_step(rng
     np.testing.assert_allclose(lm.solve_damped(J, g, 1e-3, D, lm.LMConfig()), sparse, rtol=1e-10, atol=1e-14)
 
 
-def test_rejected_steps_reuse_the_gram_matrix(rng):
+def test_rejected_steps_reuse_the_gram_matrix(rng, monkeypatch):
     """LM's rejected steps re-solve with the same J: J^T J is formed once per J (the
     cache), and the steps are the ones an uncached solve gives."""
     J = sp.random(60, 12, density=0.3, random_state=1, format="csr") + sp.eye(60, 12, format="csr")
@@ -272,26 +272,42 @@ def test_rejected_steps_reuse_the_gram_matrix(rng):
     assert not np.allclose(a, b)
 
     # In the loop: a mildly nonlinear problem from far off rejects steps; each
-    # Jacobian's transpose is taken twice (g, and J^T J), however many solves use it.
+    # Jacobian's J^T J is formed once, however many solves use it.
     formed: list = []  # the Jacobians themselves: alive, their ids are not reused
+    real_gram = lm.gram
 
-    class Counting(sp.csr_matrix):
-        @property
-        def T(self):
-            formed.append(self)
-            return super().T
+    def counting_gram(J, *args):
+        formed.append(J)
+        return real_gram(J, *args)
 
     target = np.array([1.0, -2.0])
 
     def evaluate(x, jac):
         out = {"r": np.array([x[0], 10 * x[1]]) - target + 2.0 * np.sin(3 * x)}
         if jac:
-            out["J"] = Counting(sp.diags([1.0, 10.0]) + sp.diags(6.0 * np.cos(3 * x)))
+            out["J"] = sp.csr_matrix(sp.diags([1.0, 10.0]) + sp.diags(6.0 * np.cos(3 * x)))
         return out
 
+    monkeypatch.setattr(lm, "gram", counting_gram)
     res = lm.levenberg_marquardt(evaluate, lambda x, d: x + d, np.array([8.0, 8.0]),
                                  lm.LMConfig(max_iterations=40, mu0=1e-8, ftol=0.0), callback=None)
     assert sum(not h["accepted"] for h in res.history) > 0
     from collections import Counter
 
-    assert max(Counter(id(J) for J in formed).values()) == 2
+    counts = Counter(id(J) for J in formed)
+    assert max(counts.values()) == 1 and len(counts) == res.n_accepted + 1
+
+
+@pytest.mark.parametrize("shape,blocks", [((61, 38), (3, 3)), ((60, 39), (6, 3)), ((7, 5), (3, 3)),
+                                          ((45, 30), (1, 3)), ((0, 4), (3, 3))])
+def test_the_blocked_gram_matrix_is_the_product(rng, shape, blocks):
+    # Shapes that are not whole blocks (padding cropped), a J with rows in dense groups
+    # and scattered entries, and an empty J.
+    R, n = shape
+    J = sp.random(R, n, density=0.15, random_state=np.random.default_rng(rng.integers(1 << 30)), format="csr")
+    if R >= 6 and n >= 9:
+        J[:6, 3:9] = rng.normal(size=(6, 6))
+    S = lm.gram(J, *blocks)
+    assert isinstance(S, sp.csr_matrix) and S.shape == (n, n)
+    np.testing.assert_allclose(S.toarray(), (J.T @ J).toarray(), rtol=1e-12, atol=1e-12)
+    assert not np.any(S.data == 0.0)  # zeros stored inside blocks are dropped
