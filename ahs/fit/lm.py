@@ -383,16 +383,27 @@ def gram(J: sp.spmatrix, row_block: int = 3, col_block: int = 3) -> sp.csr_matri
     3 x 3) 0.28 -> 0.19 s; the render refinement's J (31k x 3.3k, 3 x 3) 0.60 -> 0.39 s.
     """
     J = sp.csr_matrix(J)
-    R, n = J.shape
-    if R == 0 or J.nnz == 0:
+    n = J.shape[1]
+    if J.shape[0] == 0 or J.nnz == 0:
         return sp.csr_matrix((n, n))
+    return _bsr_gram(_as_bsr(J, row_block, col_block), n)
+
+
+def _as_bsr(J: sp.csr_matrix, row_block: int, col_block: int) -> sp.bsr_matrix:
+    """J as a BSR matrix of ``row_block x col_block`` blocks, zero rows and columns
+    padded to whole blocks."""
+    R, n = J.shape
     pr, pc = -R % row_block, -n % col_block
     if pr or pc:
         J = sp.csr_matrix((J.data, J.indices, np.concatenate([J.indptr, np.full(pr, J.indptr[-1])])),
                           shape=(R + pr, n + pc))
-    B = J.tobsr(blocksize=(row_block, col_block))
+    return J.tobsr(blocksize=(row_block, col_block))
+
+
+def _bsr_gram(B: sp.bsr_matrix, n: int) -> sp.csr_matrix:
+    """``B^T B`` as csr, cropped to (n, n), without the zeros stored inside blocks."""
     S = (B.T @ B).tocsr()
-    if pc:
+    if S.shape[0] != n:
         S = S[:n][:, :n]
     S.eliminate_zeros()
     return S
@@ -471,14 +482,15 @@ def solve_damped(
     Q = np.sqrt(np.clip(lam, 0.0, None))[:, :, None] * np.transpose(E, (0, 2, 1))  # (N, k, k)
     rows_flat = point_rows.ravel()
     J1p = J1[rows_flat]
-    rr = (np.arange(N)[:, None, None] * k + np.arange(k)[None, :, None]) * np.ones((1, 1, k), dtype=np.int64)
-    cc = (np.arange(N)[:, None, None] * k + np.arange(k)[None, None, :]) * np.ones((1, k, 1), dtype=np.int64)
-    Qb = sp.csr_matrix((Q.ravel(), (rr.ravel(), cc.ravel())), shape=(N * k, N * k))
-    J1t = (Qb @ J1p).tocsr()
+    # (Q J1)[point rows]: point p's k rows are one block row of k x 3 blocks, each
+    # block multiplied by Q_p in place (the block-diagonal product, without forming it).
+    Bp = _as_bsr(J1p, k, 3)
+    brow = np.repeat(np.arange(N), np.diff(Bp.indptr))
+    J1t = sp.bsr_matrix((np.matmul(Q[brow], Bp.data), Bp.indices, Bp.indptr), shape=Bp.shape)
     other = np.ones(J.shape[0], dtype=bool)
     other[rows_flat] = False
     J1o = J1[np.flatnonzero(other)]
-    S = (gram(J1t, k) + gram(J1o)).tocsr()
+    S = (_bsr_gram(J1t, n1) + gram(J1o)).tocsr()
     y = np.einsum("pki,pij,pj->pk", T, Ki, g2)
     By = J1p.T @ y.ravel()
     if T1 is not None:
