@@ -320,19 +320,28 @@ def triangle_supports(W: sp.spmatrix, triangles: np.ndarray) -> tuple[np.ndarray
     c3 = np.where(v3.reshape(len(tri), -1) != 0, c3, -1)
     srt = np.sort(c3, axis=1)
     uniq = np.concatenate([np.ones((len(tri), 1), bool), srt[:, 1:] != srt[:, :-1]], axis=1) & (srt >= 0)
-    K = int(uniq.sum(axis=1).max())
-    cols = np.zeros((len(tri), K), dtype=np.int64)
-    wts = np.zeros((len(tri), 3, K))
-    for t in range(len(tri)):
-        u = srt[t][uniq[t]]
-        cols[t, : len(u)] = u
-        cols[t, len(u):] = u[0]
-        pos = {int(v): i for i, v in enumerate(u)}
-        for k in range(3):
-            row = Wc[tri[t, k]]
-            for j, wv in zip(row, Wv[tri[t, k]]):
-                if wv != 0:
-                    wts[t, k, pos[int(j)]] += wv
+    # Each triangle's sorted unique ids, left-aligned (a stable argsort of ~uniq moves
+    # the unique entries first, in order) and padded with the first; each corner's
+    # weights are then added at the slot of their id (vectorised: a loop over the
+    # triangles was 0.8 s of a fit's set-up at level 4).
+    T = len(tri)
+    nu = uniq.sum(axis=1)
+    K = int(nu.max(initial=1))
+    order = np.argsort(~uniq, axis=1, kind="stable")[:, :K]
+    cols = np.take_along_axis(srt, order, axis=1)
+    cols = np.where(np.arange(K)[None, :] < nu[:, None], cols, cols[:, :1])
+    wts = np.zeros((T, 3, K))
+    c3 = c3.reshape(T, 3, -1)
+    live = c3 >= 0
+    t_i, k_i, _ = np.nonzero(live)
+    ids = c3[live]
+    # The slot of each id in its triangle's sorted cols: one searchsorted over all
+    # triangles, each triangle's row offset by ``t * stride`` (padding sorts last).
+    stride = int(srt.max(initial=0)) + 2
+    valid = np.arange(K)[None, :] < nu[:, None]
+    flat = (np.arange(T)[:, None] * stride + np.where(valid, cols, stride - 1)).ravel()
+    pos = np.searchsorted(flat, t_i * stride + ids) - t_i * K
+    np.add.at(wts, (t_i, k_i, pos), v3[live])
     return cols, wts
 
 
