@@ -254,17 +254,31 @@ def _cosines(z: np.ndarray, hand: np.ndarray, intr: Intrinsics, k: int) -> np.nd
     NaN on the hand where no normal is defined (a discontinuity within the hand)."""
     from ahs.sensor.camera import normals_from_depth
 
+    import dataclasses
+
     if not hand.any():
         return np.ones(z[::k, ::k].shape)
-    m = hand.astype(np.float64)
-    zs = ndimage.gaussian_filter(np.where(hand, z, 0.0), 1.5)
+    # Only the hand's box, with a margin past the filter's reach (truncate 4 sigma =
+    # 6 px) and the normals' neighbours: outside it both filtered images are 0 and the
+    # cosine is 1, and inside every value is the full image's, bit for bit (the shifted
+    # principal point is exact: an integer off a double).  The whole image was 1.3 of
+    # the 2.0 s a 15-frame 640x480 sequence spent here.
+    rows, cols = np.nonzero(hand)
+    m_px = 8
+    r0, r1 = max(int(rows.min()) - m_px, 0), min(int(rows.max()) + m_px + 1, z.shape[0])
+    c0, c1 = max(int(cols.min()) - m_px, 0), min(int(cols.max()) + m_px + 1, z.shape[1])
+    hb, zb = hand[r0:r1, c0:c1], z[r0:r1, c0:c1]
+    ib = dataclasses.replace(intr, width=c1 - c0, height=r1 - r0, cx=intr.cx - c0, cy=intr.cy - r0)
+    m = hb.astype(np.float64)
+    zs = ndimage.gaussian_filter(np.where(hb, zb, 0.0), 1.5)
     ws = ndimage.gaussian_filter(m, 1.5)
-    zsm = np.where(hand & (ws > 1e-6), zs / np.maximum(ws, 1e-6), 0.0)
-    n, valid = normals_from_depth(zsm, intr, 1)
-    d = ray_directions(intr, 1)
+    zsm = np.where(hb & (ws > 1e-6), zs / np.maximum(ws, 1e-6), 0.0)
+    n, valid = normals_from_depth(zsm, ib, 1)
+    d = ray_directions(ib, 1)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    cos = np.abs(np.einsum("hwc,hwc->hw", np.nan_to_num(n), d))
-    cos = np.where(valid, cos, np.where(hand, np.nan, 1.0))
+    cb = np.abs(np.einsum("hwc,hwc->hw", np.nan_to_num(n), d))
+    cos = np.ones(z.shape)
+    cos[r0:r1, c0:c1] = np.where(valid, cb, np.where(hb, np.nan, 1.0))
     return cos[::k, ::k]
 
 
