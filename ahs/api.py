@@ -159,10 +159,12 @@ def simulate_sequence(out: str | Path, force: bool = False, quiet: bool = True, 
 def sample_posterior(fit: str | Path, config: str | Path | None = None, overrides: Seq[str] = (),
                      steps: int | None = None, walkers: int | None = None, seed: int | None = None,
                      likelihood: str | None = None, temperature: float | None = None,
-                     seq: str | Path | None = None, force: bool = False, quiet: bool = True) -> dict[str, Any]:
+                     seq: str | Path | None = None, force: bool = False, quiet: bool = True,
+                     calibration: str | Path | None = None) -> dict[str, Any]:
     """Sample the shape posterior of a fit with emcee (``ahs sample``) into
-    ``fit/posterior/``.  ``steps`` ... ``temperature`` override the config (``None``:
-    as configured), as the command's options do.
+    ``fit/posterior/``.  ``steps`` ... ``temperature`` and ``calibration`` ("default",
+    "none" or a file, :mod:`ahs.infer.calibration`) override the config (``None``: as
+    configured), as the command's options do.
 
     Returns:
         the content of ``posterior/summary.json`` (digit, palm and per-bone lengths in
@@ -173,7 +175,8 @@ def sample_posterior(fit: str | Path, config: str | Path | None = None, override
 
     sets = list(overrides)
     for key, v in (("sampler.steps", steps), ("sampler.walkers", walkers), ("sampler.seed", seed),
-                   ("likelihood.kind", likelihood), ("likelihood.temperature", temperature)):
+                   ("likelihood.kind", likelihood), ("likelihood.temperature", temperature),
+                   ("calibration", None if calibration is None else str(calibration))):
         if v is not None:
             sets.append(f"{key}={v!r}" if isinstance(v, str) else f"{key}={v}")
     cfg = load_config(PosteriorConfig, config, sets)

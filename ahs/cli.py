@@ -155,7 +155,34 @@ def _build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--config", type=Path, default=None, help="a TOML file ([sampler], [likelihood])")
     sm.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override one setting, e.g. likelihood.frames=5 (repeatable)")
+    sm.add_argument("--calibration", default=None, metavar="FILE",
+                    help="widen the intervals for what the posterior cannot see: 'default' (the calibration "
+                         "shipped with ahs for the fit's method, learnt on simulated training subjects), a file "
+                         "written by 'ahs calibrate learn', or 'none' (default: default)")
     sm.add_argument("--force", action="store_true", help="replace the fit's earlier posterior/")
+
+    cb = sub.add_parser("calibrate", help="learn or check the posterior's calibration on sampled fits with ground truth")
+    csub = cb.add_subparsers(dest="calibrate_command", required=True, parser_class=_Parser)
+    cl = csub.add_parser("learn", parents=[common],
+                         help="learn a calibration from sampled training fits (each with posterior/ and gt/)")
+    cl.add_argument("roots", type=Path, nargs="+", help="folders searched for sampled fits (e.g. a study's fits/)")
+    cl.add_argument("--out", type=Path, required=True, help="the calibration file to write (JSON)")
+    cl.add_argument("--note", default="", help="where the training fits came from (kept in the file)")
+    cl.add_argument("--method", default=None, choices=METHODS,
+                    help="the fit method of the training fits: the calibration is then applied to such fits "
+                         "only (default: the method all training fits share)")
+    cl.add_argument("--grouping", default="bone", choices=("bone", "kind", "all"),
+                    help="bones that share a bias and discrepancy sd: each bone (both sides), each kind "
+                         "(metacarpals, thumb and finger phalanges by segment), or all (default %(default)s)")
+    cl.add_argument("--force", action="store_true", help="replace an earlier calibration file of ahs")
+    cc = csub.add_parser("check", parents=[common],
+                         help="coverage, sharpness and interval score of each method on sampled fits with ground truth")
+    cc.add_argument("roots", type=Path, nargs="+", help="folders searched for sampled fits (held-out subjects)")
+    cc.add_argument("--calibration", default="default", metavar="FILE",
+                    help="the calibration to check ('default': the one shipped for the fits' method; 'none': "
+                         "the posteriors' own intervals only)")
+    cc.add_argument("--json", type=Path, default=None, help="also write the numbers to this JSON file")
+    cc.add_argument("--force", action="store_true", help="replace an earlier --json file of ahs calibrate")
 
     b = sub.add_parser("bench", help="speed measurements")
     bsub = b.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
@@ -347,10 +374,69 @@ def _sample(args: argparse.Namespace) -> int:
 
     doc = sample_posterior(args.fit, args.config, args.overrides, steps=args.steps, walkers=args.walkers,
                            seed=args.seed, likelihood=args.likelihood, temperature=args.temperature,
-                           seq=args.seq, force=args.force, quiet=args.quiet)
-    sd = ", ".join(f"{k} {v['mcmc']['sd']:.2f}" for k, v in doc["quantities"].items())
+                           seq=args.seq, force=args.force, quiet=args.quiet, calibration=args.calibration)
+    tag = "calibrated" if doc.get("calibration", {}).get("method") == "discrepancy" else "mcmc"
+    sd = ", ".join(f"{k} {v[tag]['sd']:.2f}" for k, v in doc["quantities"].items())
     print(f"ahs: wrote {args.fit}/posterior: {doc['iterations']} steps, tau_max {doc['tau_max']:.1f}, "
-          f"posterior sd (mm): {sd}")
+          f"{'calibrated ' if tag == 'calibrated' else ''}sd (mm): {sd}")
+    return 0
+
+
+def _calibrate_learn(args: argparse.Namespace) -> int:
+    from ahs.infer import calibration as cal
+    from ahs.io.atomic import write_json
+    from ahs.io.outputs import check_file_output
+
+    check_file_output(args.out, cal.FORMAT, args.force, option="--out")
+    cases = cal.collect_cases(args.roots)
+    fits = sorted(set(cases.fit))
+    methods = sorted(set(cases.method))
+    method = args.method or (methods[0] if len(methods) == 1 else None)
+    if method is None:
+        raise InputError(f"the training fits mix the methods {', '.join(methods)}: pass --method, "
+                         "or learn from one method's fits")
+    learnt = cal.learn(cases.select(cases.method == method),
+                       source={"note": args.note, "method": method or None, "fits": sorted(set(cases.fit[cases.method == method])),
+                               "roots": [str(r) for r in args.roots]}, grouping=args.grouping)
+    write_json(args.out, learnt.to_dict())
+    b, q = learnt.bones.of("all"), learnt.quantities.of("all")
+    print(f"ahs: wrote {args.out}: {len(fits)} fits, {len(cases)} cases; pooled bias / discrepancy sd (mm): "
+          f"bones {b[0]:+.2f} / {b[1]:.2f}, derived lengths {q[0]:+.2f} / {q[1]:.2f}")
+    return 0
+
+
+def _calibrate_check(args: argparse.Namespace) -> int:
+    from ahs.infer import calibration as cal
+    from ahs.io.atomic import write_json
+    from ahs.io.outputs import check_file_output
+
+    if args.json is not None:
+        check_file_output(args.json, "ahs-calibration-check", args.force)
+    path = None if args.calibration in ("default", "none") else Path(args.calibration)
+    calib = None if path is None else cal.read_calibration(path)  # a bad file before any work
+    cases = cal.collect_cases(args.roots)
+    methods = sorted(set(cases.method))
+    if args.calibration == "default":
+        if len(methods) != 1 or not cal.default_calibration_path(methods[0]).is_file():
+            raise InputError(f"fits of --method {', '.join(methods) or '?'}: no shipped calibration for them "
+                             "(pass --calibration FILE or none)")
+        path = cal.default_calibration_path(methods[0])
+        calib = cal.read_calibration(path)
+    res = cal.evaluate(cases, calib)
+    print(f"{'':12s}{'method':12s}{'50 % interval holds truth':>34s}{'90 % interval holds truth':>34s}"
+          f"{'half-width 90 % (mm)':>22s}")
+    for part, r in res.items():
+        for name, row in r.items():
+            if not isinstance(row, dict):
+                continue
+            cells = []
+            for lv in ("0.5", "0.9"):
+                c = row[lv]["coverage"]
+                cells.append(f"{c['hits']:>5d}/{c['n']:<5d}{c['rate']:6.1%} [{c['ci95'][0]:.0%}, {c['ci95'][1]:.0%}]")
+            print(f"{part:12s}{name:12s}{cells[0]:>34s}{cells[1]:>34s}{row['0.9']['median_half_width']:>22.2f}")
+    if args.json is not None:
+        write_json(args.json, {"format": "ahs-calibration-check", "calibration": None if calib is None else str(path),
+                               "roots": [str(r) for r in args.roots], "results": res})
     return 0
 
 
@@ -428,8 +514,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         ("bench", "sample"): _bench_sample,
         ("bench", "fit"): _bench_fit,
         ("sample", None): _sample,
+        ("calibrate", "learn"): _calibrate_learn,
+        ("calibrate", "check"): _calibrate_check,
     }
-    key = (args.command, getattr(args, "model_command", None) or getattr(args, "bench_command", None))
+    key = (args.command, getattr(args, "model_command", None) or getattr(args, "bench_command", None)
+           or getattr(args, "calibrate_command", None))
     try:
         return handlers[key](args)
     except InputError as exc:

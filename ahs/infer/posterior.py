@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections.abc import Sequence
@@ -56,11 +57,18 @@ class PosteriorConfig:
         sampler: walkers, steps, seed, ...
         likelihood: kind, temperature, ...
         surface_samples: posterior draws used for the surface standard deviation.
+        calibration: how summary.json's ``bone_lengths_mm`` and each derived length's
+            ``calibrated`` entry widen the posterior for what it cannot see
+            (:mod:`ahs.infer.calibration`): ``"default"`` (the calibration shipped with
+            ahs, learnt on simulated training subjects), a calibration file's path, or
+            ``"none"`` (the posterior's own quantiles, as ``bone_lengths_mm_posterior``
+            always holds them).
     """
 
     sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(walkers=32, steps=4000))
     likelihood: LikelihoodConfig = field(default_factory=LikelihoodConfig)
     surface_samples: int = 200
+    calibration: str = "default"
 
 
 def _log(msg: str, quiet: bool) -> None:
@@ -227,6 +235,62 @@ def bone_length_stats(lengths_mm: np.ndarray, names: Sequence[str], truth_mm: np
     return out
 
 
+def _calibration(setting: str, method: str) -> tuple[Any, str] | str:
+    """The calibration ``setting`` names for a fit of ``method`` and where it came from,
+    or why there is none ("default" for a method no calibration was learnt for, a file
+    learnt on another method's fits, or "none")."""
+    from ahs.infer.calibration import default_calibration_path, read_calibration
+
+    if setting == "none":
+        return "not asked for (calibration = none)"
+    if setting == "default":
+        path = default_calibration_path(method)
+        if not path.is_file():
+            return f"ahs ships no calibration for --method {method} fits"
+        return read_calibration(path), f"default: {path.name}"
+    cal = read_calibration(Path(setting))
+    learnt_on = cal.source.get("method")
+    if learnt_on not in (None, method):
+        # Another fitter makes other errors: a calibration says nothing about them.
+        return f"{setting} was learnt on --method {learnt_on} fits; this fit is --method {method}"
+    return cal, str(setting)
+
+
+def apply_calibration(doc: dict[str, Any], cal: Any, where: str) -> None:
+    """Turn a summary's per-bone and derived lengths into calibrated ones, in place.
+
+    ``bone_lengths_mm`` becomes the calibrated ``N(mean - beta, sd^2 + sigma^2)`` of each
+    bone (:mod:`ahs.infer.calibration`, its quantiles Gaussian), the posterior's own
+    moving to ``bone_lengths_mm_posterior``; each derived length gains ``calibrated``;
+    ``calibration`` records the method and its source.  With the truth, each calibrated
+    entry says whether its 50 % and 90 % intervals hold it.
+    """
+    from ahs.infer.calibration import gaussian_stats
+
+    def calibrated(e: dict[str, Any], beta: float, sig: float, truth: float | None) -> dict[str, Any]:
+        st: dict[str, Any] = gaussian_stats(e["mean"] - beta, math.hypot(e["sd"], sig))
+        if truth is not None:
+            st["truth"] = truth
+            st["in50"] = bool(st["q25"] <= truth <= st["q75"])
+            st["in90"] = bool(st["q05"] <= truth <= st["q95"])
+        return st
+
+    raw = doc.get("bone_lengths_mm_posterior") or doc["bone_lengths_mm"]
+    doc["bone_lengths_mm_posterior"] = raw
+    doc["bone_lengths_mm"] = {name: calibrated(e, *cal.bone(name), e.get("truth"))
+                              for name, e in raw.items()}
+    for name, q in doc.get("quantities", {}).items():
+        q["calibrated"] = calibrated(q["mcmc"], *cal.quantities.of(name), q.get("truth"))
+    doc["calibration"] = {
+        "method": "discrepancy",
+        "grouping": cal.grouping,
+        "file": where,
+        "source": cal.source,
+        "meaning": "each length's error beyond the posterior, learnt on simulated training subjects: "
+                   "centre = posterior mean - bias, sd = sqrt(posterior sd^2 + discrepancy sd^2)",
+    }
+
+
 def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(), quiet: bool = False,
                   seq_path: str | Path | None = None, force: bool = False) -> dict[str, Any]:
     """Sample the shape posterior of the fit in ``fit_dir``; returns summary.json's content.
@@ -247,6 +311,7 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     except ValueError as exc:
         raise InputError(f"--walkers: {exc}") from None
     fit = read_fit(fit_dir)
+    cal_src = _calibration(cfg.calibration, fit.method)  # a bad file is refused before any work
     # result.json holds the sequence's absolute path; a relative one (earlier versions)
     # is found against the working directory, then the fit folder (read_fit).
     seq = Path(seq_path) if seq_path is not None else fit.sequence
@@ -257,11 +322,11 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     out = Path(fit_dir) / "posterior"
     check_output(out, "posterior", force, inputs=(seq,), option="the posterior folder")
     with exclusive_lock(Path(fit_dir) / ".ahs-posterior.lock", f"the posterior of {fit_dir}"):
-        return _run_posterior(fit, seq, out, cfg, quiet, force, t0)
+        return _run_posterior(fit, seq, out, cfg, quiet, force, t0, cal_src)
 
 
 def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: bool, force: bool,
-                   t0: float) -> dict[str, Any]:
+                   t0: float, cal_src: tuple[Any, str] | str = "not asked for") -> dict[str, Any]:
     import shutil
 
     from ahs.fit.data import prepare_data
@@ -343,6 +408,14 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
                 entry[tag]["in50"] = bool(lo50 <= truth[k] <= hi50)
                 entry[tag]["in90"] = bool(lo90 <= truth[k] <= hi90)
         doc["quantities"][name] = entry
+    doc["bone_lengths_mm_posterior"] = doc["bone_lengths_mm"]
+    if isinstance(cal_src, tuple):
+        apply_calibration(doc, *cal_src)
+    else:
+        doc["calibration"] = {"method": "none", "why": cal_src}
+        if not cal_src.startswith("not asked"):
+            _log(f"warning: {cal_src}: the intervals are the posterior's own, which know only the sensor "
+                 "noise at the fitted poses", False)
     doc["laplace"] = {"mean": mean_l.tolist(), "sd": sd_l.tolist(), "cov": cov_l.tolist()}
     doc["map"] = z_map.tolist()
     doc["names"] = list(NAMES)

@@ -118,15 +118,20 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     # Every bone of result.json, by the same names (CONTRACT.md), in mm; the digit
     # lengths are sums of the phalanges' draws, so their medians agree within sampling.
     bone_names = json.loads((fit / "result.json").read_text())["parameters"]["shape"]["bone_names"]
-    for key in ("bone_lengths_mm", "bone_lengths_mm_laplace"):
+    for key in ("bone_lengths_mm", "bone_lengths_mm_posterior", "bone_lengths_mm_laplace"):
         bl = doc[key]
         assert list(bl) == bone_names
         for e in bl.values():
             assert e["q05"] <= e["q25"] <= e["q50"] <= e["q75"] <= e["q95"] and e["sd"] > 0
             assert 5.0 < e["mean"] < 120.0 and isinstance(e["in90"], bool) and e["truth"] > 0
     fit_len = json.loads((fit / "result.json").read_text())["parameters"]["shape"]["bone_lengths_mm"]
+    raw = doc["bone_lengths_mm_posterior"]
     for name in bone_names:  # the posterior is centred near the fit (a MAP in its neighbourhood)
-        assert abs(doc["bone_lengths_mm"][name]["q50"] - fit_len[name]) < 5 * doc["bone_lengths_mm"][name]["sd"] + 0.5
+        assert abs(raw[name]["q50"] - fit_len[name]) < 5 * raw[name]["sd"] + 0.5
+    # This fit is --method correspondence, for which ahs ships no calibration: the
+    # intervals stay the posterior's own, and the summary says why.
+    assert doc["calibration"]["method"] == "none" and "correspondence" in doc["calibration"]["why"]
+    assert doc["bone_lengths_mm"] == raw
     ply = read_ply(post / "surface_sd.ply")
     assert ply.face_colors is not None and ply.face_colors.shape == ply.faces.shape
     assert ply.scalars["quality"].shape == (len(ply.vertices),) and np.all(ply.scalars["quality"] >= 0)
@@ -145,6 +150,34 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     assert rc == 0
     longer = json.loads((post / "summary.json").read_text())
     assert longer["iterations"] == 180 and longer["n_log_prob_evals"] < 2 * doc["n_log_prob_evals"]
+    # A calibration file (learnt on no method in particular) widens every bone: its bias
+    # off the posterior mean, its discrepancy sd added in quadrature (ahs.infer.calibration).
+    from ahs.infer import calibration as cal
+
+    pc = cal.PosteriorCalibration(cal.Discrepancy({"all": 0.5, "finger2-1": -1.0}, {"all": 1.5, "finger2-1": 2.0}),
+                                  cal.Discrepancy({"all": 1.0}, {"all": 3.0}), {}, {"note": "test"})
+    cfile = fit.parent / "cal.json"
+    cfile.write_text(json.dumps(pc.to_dict()))
+    assert main(["sample", str(fit), "--steps", "180", "--walkers", "16", "--quiet", "--force",
+                 "--calibration", str(cfile)]) == 0
+    done = json.loads((post / "summary.json").read_text())
+    assert done["calibration"]["method"] == "discrepancy" and done["calibration"]["file"] == str(cfile)
+    raw = done["bone_lengths_mm_posterior"]
+    for name in bone_names:
+        beta, sig = pc.bone(name)
+        assert done["bone_lengths_mm"][name]["mean"] == pytest.approx(raw[name]["mean"] - beta)
+        assert done["bone_lengths_mm"][name]["sd"] == pytest.approx(np.hypot(raw[name]["sd"], sig))
+    for q in done["quantities"].values():
+        assert q["calibrated"]["sd"] >= 3.0 and isinstance(q["calibrated"]["in90"], bool)
+    # One learnt on another method's fits is not applied (and says so).
+    cfile.write_text(json.dumps(pc.to_dict() | {"source": {"method": "both"}}))
+    assert main(["sample", str(fit), "--steps", "180", "--walkers", "16", "--quiet", "--force",
+                 "--calibration", str(cfile)]) == 0
+    other = json.loads((post / "summary.json").read_text())
+    assert other["calibration"]["method"] == "none" and "--method both" in other["calibration"]["why"]
+    # A bad file is refused before any sampling, naming the file.
+    cfile.write_text("{}")
+    assert main(["sample", str(fit), "--quiet", "--force", "--calibration", str(cfile)]) == 2
 
 
 def test_ahs_sample_rejects_a_folder_that_is_not_a_fit(tmp_path, capsys):
