@@ -206,18 +206,30 @@ def posterior_section(sec: Section, fit_dir: Path) -> None:
     pdir = fit_dir / "posterior"
     doc = _read_json(pdir / "summary.json")
     rows = []
+    calibrated = (doc.get("calibration") or {}).get("method") == "discrepancy"
     for name, q in doc.get("quantities", {}).items():
         mc, la = q["mcmc"], q["laplace"]
-        rows.append([name, mc["mean"], mc["sd"], mc.get("q05"), mc.get("q95"), la["sd"],
-                     q.get("truth"), None if "truth" not in q else ("yes" if mc.get("in90") else "no")])
+        iv = q["calibrated"] if calibrated and "calibrated" in q else mc
+        rows.append([name, mc["mean"], mc["sd"], iv.get("q05"), iv.get("q95"), la["sd"],
+                     q.get("truth"), None if "truth" not in q else ("yes" if iv.get("in90") else "no")])
     sec.paragraph(
         f"emcee: {doc.get('walkers')} walkers × {doc.get('iterations')} steps; integrated autocorrelation "
         f"time τ_max {_fmt(doc.get('tau_max'), 1)} steps ({'long enough' if doc.get('long_enough') else 'shorter than 50 τ'}); "
         f"mean acceptance {_fmt(doc.get('acceptance_mean'), 2)}; likelihood {doc.get('likelihood', {}).get('kind', '?')}.")
+    if calibrated:
+        cal = doc["calibration"]
+        sec.paragraph(
+            "The 5 % and 95 % columns are the calibrated interval (ahs.infer.calibration, "
+            f"{cal.get('file', '')}): the posterior widened by the bias and the discrepancy learnt on simulated "
+            "training subjects, because the posterior alone knows the sensor noise and not the fit's own errors.")
+    elif doc.get("calibration"):
+        sec.paragraph(f"Not calibrated: {doc['calibration'].get('why', '')}. The intervals are the posterior's own, "
+                      "which know only the sensor noise at the fitted poses: expect them to be too narrow.")
     sec.table(["quantity", "mean (mm)", "sd (mm)", "5 % (mm)", "95 % (mm)", "Laplace sd (mm)", "truth (mm)",
                "truth in 90 %"], rows,
-              caption=f"Posterior of the derived lengths of {fit_dir.name} (MCMC; Laplace sd beside it; the "
-                      "truth where the sequence is simulated).")
+              caption=f"Posterior of the derived lengths of {fit_dir.name} (MCMC mean and sd; the 90 % interval "
+                      f"{'calibrated' if calibrated else 'of the MCMC draws'}; Laplace sd beside it; the truth "
+                      "where the sequence is simulated).")
     if (pdir / "corner.png").is_file():
         sec.figure(pdir / "corner.png", caption=(
             f"Corner plot of the shape posterior of {fit_dir.name}: the derived lengths in mm (five digits, "

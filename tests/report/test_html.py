@@ -198,3 +198,31 @@ def test_broken_internal_link_is_caught():
     sec._render = render_with_old_id  # type: ignore[method-assign]
     with pytest.raises(RuntimeError, match="elsewhere"):
         rep.render()
+
+
+def test_the_posterior_table_shows_the_calibrated_interval_and_says_so(tmp_path):
+    import json
+
+    from ahs.infer.calibration import gaussian_stats
+    from ahs.report.build import posterior_section
+    from ahs.report.html import Report
+
+    fit = tmp_path / "fit"
+    (fit / "posterior").mkdir(parents=True)
+    raw = gaussian_stats(70.0, 0.3) | {"in90": False}
+    wide = gaussian_stats(70.5, 2.0) | {"in90": True}
+    doc = {"walkers": 32, "iterations": 100, "tau_max": 10.0, "long_enough": True,
+           "quantities": {"digit2_mm": {"mcmc": raw, "laplace": raw, "calibrated": wide, "truth": 72.0}},
+           "calibration": {"method": "discrepancy", "file": "default: posterior_calibration_both.json"}}
+    (fit / "posterior" / "summary.json").write_text(json.dumps(doc))
+    rep = Report("t")
+    posterior_section(rep.section("p"), fit)
+    html = rep.render()
+    assert f"{wide['q95']:.4g}" in html and f"{raw['q95']:.4g}" not in html
+    assert "calibrated interval" in html and "posterior_calibration_both.json" in html
+    doc["calibration"] = {"method": "none", "why": "ahs ships no calibration for --method render fits"}
+    (fit / "posterior" / "summary.json").write_text(json.dumps(doc))
+    rep = Report("t")
+    posterior_section(rep.section("p"), fit)
+    html = rep.render()
+    assert f"{raw['q95']:.4g}" in html and "Not calibrated" in html and "--method render" in html
