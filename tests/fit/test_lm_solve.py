@@ -304,9 +304,10 @@ def test_the_blocked_gram_matrix_is_the_product(rng, shape, blocks):
     # Shapes that are not whole blocks (padding cropped), a J with rows in dense groups
     # and scattered entries, and an empty J.
     R, n = shape
-    J = sp.random(R, n, density=0.15, random_state=np.random.default_rng(rng.integers(1 << 30)), format="csr")
+    J = sp.random(R, n, density=0.15, random_state=np.random.default_rng(rng.integers(1 << 30)), format="lil")
     if R >= 6 and n >= 9:
         J[:6, 3:9] = rng.normal(size=(6, 6))
+    J = J.tocsr()
     S = lm.gram(J, *blocks)
     assert isinstance(S, sp.csr_matrix) and S.shape == (n, n)
     np.testing.assert_allclose(S.toarray(), (J.T @ J).toarray(), rtol=1e-12, atol=1e-12)
