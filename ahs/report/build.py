@@ -466,7 +466,10 @@ def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> N
         "six derived lengths (five digits, mean metacarpal) are checked against the simulator's truth. A calibrated "
         "posterior contains the truth in 50 % of the cases at the 50 % level and in 90 % at the 90 % level.")
     rows = []
-    for tag, label in (("mcmc", "MCMC (emcee)"), ("laplace", "Laplace")):
+    for tag, label in (("mcmc", "MCMC (emcee)"), ("laplace", "Laplace"),
+                       ("calibrated", "calibrated (ahs sample's default)")):
+        if tag == "calibrated" and tag not in cov:
+            continue
         c, e = cov.get(tag, {}), emp.get(tag, {})
         rows.append([label, c.get("n"), e.get("in50"), e.get("in90"), c.get("in50"), c.get("in90"),
                      c.get("median_abs_z"), c.get("sd_factor_for_90")])
@@ -491,9 +494,13 @@ def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> N
             "the fit's systematic error (fixed poses, model error) is not in it.")
     per = cov.get("mcmc", {}).get("per_quantity_in90", {})
     if per:
-        s.table(["quantity", "in 90 % (MCMC, Gaussian)", "in 90 % (Laplace, Gaussian)"],
-                [[k, v, cov.get("laplace", {}).get("per_quantity_in90", {}).get(k)] for k, v in per.items()],
-                caption="Coverage at the 90 % level per derived length.", formats=[None, ".0%", ".0%"])
+        has_cal = "calibrated" in cov
+        s.table(["quantity", "in 90 % (MCMC, Gaussian)", "in 90 % (Laplace, Gaussian)"]
+                + (["in 90 % (calibrated)"] if has_cal else []),
+                [[k, v, cov.get("laplace", {}).get("per_quantity_in90", {}).get(k)]
+                 + ([cov["calibrated"].get("per_quantity_in90", {}).get(k)] if has_cal else []) for k, v in per.items()],
+                caption="Coverage at the 90 % level per derived length.",
+                formats=[None, ".0%", ".0%"] + ([".0%"] if has_cal else []))
     runs = summary.get("runs", [])
     rows = []
     for r in runs:

@@ -55,14 +55,15 @@ def calibration_figure(coverage: dict[str, Any], path: str | Path) -> Path:
     central interval, for the MCMC posterior and the Laplace approximation.
 
     Args:
-        coverage: tag ("mcmc", "laplace") -> {"curve": {"levels", "coverage"}, "n"}.
+        coverage: tag ("mcmc", "laplace", "calibrated") -> {"curve": {"levels", "coverage"}, "n"}.
         path: PNG to write.
     """
     path = Path(path)
     fig, ax = plt.subplots(figsize=(5, 5), constrained_layout=True)
     ax.plot([0, 1], [0, 1], color="0.5", lw=1, ls="--", label="perfect calibration")
-    colours = {"mcmc": "#0072B2", "laplace": "#D55E00"}
-    labels = {"mcmc": "MCMC (emcee)", "laplace": "Laplace (Gauss-Newton at the MAP)"}
+    colours = {"mcmc": "#0072B2", "laplace": "#D55E00", "calibrated": "#009E73"}
+    labels = {"mcmc": "MCMC (emcee)", "laplace": "Laplace (Gauss-Newton at the MAP)",
+              "calibrated": "calibrated (MCMC + learnt discrepancy)"}
     for tag, c in sorted(coverage.items()):
         cur = c.get("curve", {})
         if cur.get("coverage"):

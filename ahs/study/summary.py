@@ -301,9 +301,15 @@ def summarise_convergence(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
     return summary
 
 
+#: The intervals a calibration study scores: the posterior's own (MCMC, Laplace) and,
+#: where ``ahs sample`` applied one, the calibrated ones (:mod:`ahs.infer.calibration`).
+CALIBRATION_TAGS = ("mcmc", "laplace", "calibrated")
+
+
 def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> dict[str, Any]:
     """Coverage of the true derived quantities by the posterior's central intervals
-    (MCMC and Laplace), per quantity and pooled, and a calibration curve."""
+    (MCMC, Laplace and, where applied, calibrated), per quantity and pooled, and a
+    calibration curve."""
     from scipy.stats import norm
 
     from ahs.study.figures import calibration_figure
@@ -321,12 +327,12 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
         for qname, q in doc["quantities"].items():
             if "truth" not in q:
                 continue
-            for tag in ("mcmc", "laplace"):
+            for tag in (t for t in CALIBRATION_TAGS if t in q):
                 st = q[tag]
                 # Gaussian level of the truth under each summary (mean, sd): z-score.
                 per.setdefault(tag, {}).setdefault(qname, []).append(
                     (q["truth"] - st["mean"]) / max(st["sd"], 1e-12))
-            row["quantities"][qname] = {"truth": q["truth"], "mcmc": q["mcmc"], "laplace": q["laplace"]}
+            row["quantities"][qname] = {"truth": q["truth"], **{t: q[t] for t in CALIBRATION_TAGS if t in q}}
         runs.append(row)
     coverage: dict[str, Any] = {}
     for tag, qs in per.items():
@@ -348,9 +354,11 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
         }
     # Interval coverage as the samplers reported it (empirical quantiles, not Gaussian).
     emp = {}
-    for tag in ("mcmc", "laplace"):
-        flags50 = [r["quantities"][k][tag]["in50"] for r in runs for k in r["quantities"]]
-        flags90 = [r["quantities"][k][tag]["in90"] for r in runs for k in r["quantities"]]
+    for tag in CALIBRATION_TAGS:
+        flags50 = [r["quantities"][k][tag]["in50"] for r in runs for k in r["quantities"] if tag in r["quantities"][k]]
+        flags90 = [r["quantities"][k][tag]["in90"] for r in runs for k in r["quantities"] if tag in r["quantities"][k]]
+        if tag == "calibrated" and not flags90:
+            continue
         emp[tag] = {"in50": float(np.mean(flags50)) if flags50 else None,
                     "in90": float(np.mean(flags90)) if flags90 else None}
     # Where the truth lies: the fitted lengths' error against the posterior's width.

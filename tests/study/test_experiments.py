@@ -107,8 +107,10 @@ def test_calibration_smoke_reports_coverage(smoke_root):
     root = smoke_root / "uncertainty_study_smoke"
     assert summary["subjects"] == 1 and (root / "calibration.png").is_file()
     cov = summary["coverage_gaussian"]
-    assert set(cov) == {"mcmc", "laplace"}
-    for tag in ("mcmc", "laplace"):
+    # The smoke fits --method both, which ahs sample calibrates by default.
+    assert set(cov) == {"mcmc", "laplace", "calibrated"}
+    assert summary["coverage_quantile"]["calibrated"]["in90"] is not None
+    for tag in ("mcmc", "laplace", "calibrated"):
         assert cov[tag]["n"] == 6 and 0.0 <= cov[tag]["in90"] <= 1.0
         assert len(cov[tag]["curve"]["coverage"]) == 9 and cov[tag]["sd_factor_for_90"] > 0
     assert summary["bias"]["median_posterior_sd_mm"] > 0
