@@ -389,15 +389,15 @@ def _calibrate_learn(args: argparse.Namespace) -> int:
 
     check_file_output(args.out, cal.FORMAT, args.force, option="--out")
     cases = cal.collect_cases(args.roots)
-    fits = sorted(set(cases.fit))
     methods = sorted(set(cases.method))
     method = args.method or (methods[0] if len(methods) == 1 else None)
     if method is None:
         raise InputError(f"the training fits mix the methods {', '.join(methods)}: pass --method, "
                          "or learn from one method's fits")
-    learnt = cal.learn(cases.select(cases.method == method),
-                       source={"note": args.note, "method": method or None, "fits": sorted(set(cases.fit[cases.method == method])),
-                               "roots": [str(r) for r in args.roots]}, grouping=args.grouping)
+    cases = cases.select(cases.method == method)
+    fits = sorted(set(cases.fit))
+    learnt = cal.learn(cases, source={"note": args.note, "method": method or None, "fits": fits,
+                                      "roots": [str(r) for r in args.roots]}, grouping=args.grouping)
     write_json(args.out, learnt.to_dict())
     b, q = learnt.bones.of("all"), learnt.quantities.of("all")
     print(f"ahs: wrote {args.out}: {len(fits)} fits, {len(cases)} cases; pooled bias / discrepancy sd (mm): "

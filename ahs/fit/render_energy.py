@@ -343,7 +343,8 @@ def triangle_supports(W: sp.spmatrix, triangles: np.ndarray) -> tuple[np.ndarray
     K = int(nu.max(initial=1))
     order = np.argsort(~uniq, axis=1, kind="stable")[:, :K]
     cols = np.take_along_axis(srt, order, axis=1)
-    cols = np.where(np.arange(K)[None, :] < nu[:, None], cols, cols[:, :1])
+    valid = np.arange(K)[None, :] < nu[:, None]
+    cols = np.where(valid, cols, cols[:, :1])
     wts = np.zeros((T, 3, K))
     c3 = c3.reshape(T, 3, -1)
     live = c3 >= 0
@@ -352,7 +353,6 @@ def triangle_supports(W: sp.spmatrix, triangles: np.ndarray) -> tuple[np.ndarray
     # The slot of each id in its triangle's sorted cols: one searchsorted over all
     # triangles, each triangle's row offset by ``t * stride`` (padding sorts last).
     stride = int(srt.max(initial=0)) + 2
-    valid = np.arange(K)[None, :] < nu[:, None]
     flat = (np.arange(T)[:, None] * stride + np.where(valid, cols, stride - 1)).ravel()
     pos = np.searchsorted(flat, t_i * stride + ids) - t_i * K
     np.add.at(wts, (t_i, k_i, pos), v3[live])

@@ -214,6 +214,16 @@ def _truth(seq_path: Path, bone_names) -> np.ndarray | None:
     return lengths
 
 
+def _with_truth(e: dict[str, Any], truth: float | None) -> dict[str, Any]:
+    """``e`` (mean, sd, q05 ... q95) with, when ``truth`` is given, ``truth`` and whether
+    the central 50 % and 90 % intervals hold it (``in50``, ``in90``)."""
+    if truth is not None:
+        e["truth"] = truth
+        e["in50"] = bool(e["q25"] <= truth <= e["q75"])
+        e["in90"] = bool(e["q05"] <= truth <= e["q95"])
+    return e
+
+
 def bone_length_stats(lengths_mm: np.ndarray, names: Sequence[str], truth_mm: np.ndarray | None = None
                       ) -> dict[str, dict[str, Any]]:
     """``{bone: {mean, sd, q05, q25, q50, q75, q95}}`` (mm, CONTRACT.md) of posterior
@@ -225,13 +235,7 @@ def bone_length_stats(lengths_mm: np.ndarray, names: Sequence[str], truth_mm: np
         raise ValueError(f"lengths {L.shape} do not match {len(names)} bone names")
     out: dict[str, dict[str, Any]] = {}
     for b, name in enumerate(names):
-        e: dict[str, Any] = _stats(L[:, b])
-        if truth_mm is not None:
-            t = float(truth_mm[b])
-            e["truth"] = t
-            e["in50"] = bool(e["q25"] <= t <= e["q75"])
-            e["in90"] = bool(e["q05"] <= t <= e["q95"])
-        out[str(name)] = e
+        out[str(name)] = _with_truth(_stats(L[:, b]), None if truth_mm is None else float(truth_mm[b]))
     return out
 
 
@@ -268,12 +272,7 @@ def apply_calibration(doc: dict[str, Any], cal: Any, where: str) -> None:
     from ahs.infer.calibration import gaussian_stats
 
     def calibrated(e: dict[str, Any], beta: float, sig: float, truth: float | None) -> dict[str, Any]:
-        st: dict[str, Any] = gaussian_stats(e["mean"] - beta, math.hypot(e["sd"], sig))
-        if truth is not None:
-            st["truth"] = truth
-            st["in50"] = bool(st["q25"] <= truth <= st["q75"])
-            st["in90"] = bool(st["q05"] <= truth <= st["q95"])
-        return st
+        return _with_truth(gaussian_stats(e["mean"] - beta, math.hypot(e["sd"], sig)), truth)
 
     raw = doc.get("bone_lengths_mm_posterior") or doc["bone_lengths_mm"]
     doc["bone_lengths_mm_posterior"] = raw
@@ -403,10 +402,10 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
         entry = {"mcmc": _stats(q_mcmc[:, k]), "laplace": _stats(q_lap[:, k]), "fit": float(q_fit[k])}
         if truth is not None:
             entry["truth"] = float(truth[k])
-            for tag, q in (("mcmc", q_mcmc[:, k]), ("laplace", q_lap[:, k])):
-                lo50, hi50, lo90, hi90 = np.quantile(q, [0.25, 0.75, 0.05, 0.95])
-                entry[tag]["in50"] = bool(lo50 <= truth[k] <= hi50)
-                entry[tag]["in90"] = bool(lo90 <= truth[k] <= hi90)
+            for tag in ("mcmc", "laplace"):  # the intervals of the quantiles _stats took
+                st = entry[tag]
+                st["in50"] = bool(st["q25"] <= truth[k] <= st["q75"])
+                st["in90"] = bool(st["q05"] <= truth[k] <= st["q95"])
         doc["quantities"][name] = entry
     doc["bone_lengths_mm_posterior"] = doc["bone_lengths_mm"]
     if isinstance(cal_src, tuple):
