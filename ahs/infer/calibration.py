@@ -47,7 +47,7 @@ from scipy import optimize, stats
 
 __all__ = ["Discrepancy", "fit_discrepancy", "discrepancy_interval", "conformal_factor", "coverage",
            "interval_score", "pit", "Coverage", "PosteriorCalibration", "read_calibration", "bone_group",
-           "collect_cases", "Cases", "learn", "evaluate", "gaussian_stats", "default_calibration_path", "LEVELS",
+           "collect_cases", "Cases", "learn", "evaluate", "gaussian_stats", "default_calibration_path", "LEVELS", "CURVE_LEVELS",
            "GROUPINGS"]
 
 
@@ -442,11 +442,21 @@ def learn(cases: Cases, tag: str = "mcmc", source: dict[str, Any] | None = None,
     return PosteriorCalibration(parts["bones"], parts["quantities"], conformal, dict(source or {}), grouping)
 
 
+#: Nominal levels of the calibration curve :func:`evaluate` gives.
+CURVE_LEVELS = tuple(round(0.1 * k, 1) for k in range(1, 10))
+
+
 def evaluate(cases: Cases, cal: PosteriorCalibration | None) -> dict[str, Any]:
     """Coverage at :data:`LEVELS` (with 95 % intervals on it), sharpness (median
     half-width) and the mean interval score, for the bones and the derived lengths, by
     method: the raw MCMC and Laplace posteriors' own quantiles, and with ``cal`` the
-    discrepancy-calibrated and the conformal intervals."""
+    discrepancy-calibrated and the conformal intervals.
+
+    Each Gaussian method (MCMC and Laplace through their mean and sd, the calibrated
+    interval exactly) also gets ``curve`` (coverage of the central ``N(centre, sd^2)``
+    interval at :data:`CURVE_LEVELS`) and ``pit_hist`` (10 bins of the PIT over [0, 1]),
+    so that a calibration curve and a PIT histogram can be drawn from the output alone.
+    """
     out: dict[str, Any] = {}
     for part, kind in (("bones", "bone"), ("quantities", "quantity")):
         c = cases.select(cases.kind == kind)
@@ -454,10 +464,11 @@ def evaluate(cases: Cases, cal: PosteriorCalibration | None) -> dict[str, Any]:
             continue
         res: dict[str, Any] = {}
         methods: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]] = {}
+        gauss: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for tag in ("mcmc", "laplace"):
             p = c.post[tag]
             methods[tag] = {0.5: (p["q25"], p["q75"]), 0.9: (p["q05"], p["q95"])}
-        pit_of: dict[str, np.ndarray] = {}
+            gauss[tag] = (p["mean"], np.maximum(p["sd"], 1e-9))
         if cal is not None:
             d = getattr(cal, part)
             m, s = c.post["mcmc"]["mean"], np.maximum(c.post["mcmc"]["sd"], 1e-9)
@@ -469,15 +480,19 @@ def evaluate(cases: Cases, cal: PosteriorCalibration | None) -> dict[str, Any]:
                 methods["calibrated"][lv] = (lo, hi)
                 q = cal.conformal.get(part, {}).get(f"{lv:g}", math.inf)
                 methods["conformal"][lv] = (centre - q * st, centre + q * st)
-            pit_of["calibrated"] = pit(centre, st, c.truth)
+            gauss["calibrated"] = (centre, st)
         for name, by_level in methods.items():
             row: dict[str, Any] = {}
             for lv, (lo, hi) in by_level.items():
                 cv = coverage(lo, hi, c.truth)
                 row[f"{lv:g}"] = {"coverage": cv.to_dict(), "median_half_width": float(np.median((hi - lo) / 2)),
                                   "mean_interval_score": float(np.mean(interval_score(lo, hi, c.truth, lv)))}
-            if name in pit_of:
-                row["pit_hist"] = np.histogram(pit_of[name], bins=10, range=(0, 1))[0].tolist()
+            if name in gauss:
+                centre, st = gauss[name]
+                az = np.abs(c.truth - centre) / st
+                row["curve"] = {"levels": list(CURVE_LEVELS),
+                                "coverage": [float(np.mean(az <= stats.norm.ppf(0.5 + lv / 2))) for lv in CURVE_LEVELS]}
+                row["pit_hist"] = np.histogram(pit(centre, st, c.truth), bins=10, range=(0, 1))[0].tolist()
             res[name] = row
         res["n"] = int(len(c))
         res["fits"] = int(len(set(c.fit)))

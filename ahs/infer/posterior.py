@@ -46,7 +46,7 @@ from ahs.infer.likelihood import LikelihoodConfig, make_likelihood
 from ahs.infer.sampler import SamplerConfig
 from ahs.infer.shape_space import NAMES, QUANTITY_NAMES, ShapeSpace, quantities_from_lengths
 
-__all__ = ["PosteriorConfig", "run_posterior", "laplace", "find_map"]
+__all__ = ["PosteriorConfig", "run_posterior", "laplace", "find_map", "resolve_calibration", "apply_calibration"]
 
 
 @dataclass(frozen=True)
@@ -239,7 +239,7 @@ def bone_length_stats(lengths_mm: np.ndarray, names: Sequence[str], truth_mm: np
     return out
 
 
-def _calibration(setting: str, method: str) -> tuple[Any, str] | str:
+def resolve_calibration(setting: str, method: str) -> tuple[Any, str] | str:
     """The calibration ``setting`` names for a fit of ``method`` and where it came from,
     or why there is none ("default" for a method no calibration was learnt for, a file
     learnt on another method's fits, or "none")."""
@@ -310,7 +310,7 @@ def run_posterior(fit_dir: str | Path, cfg: PosteriorConfig = PosteriorConfig(),
     except ValueError as exc:
         raise InputError(f"--walkers: {exc}") from None
     fit = read_fit(fit_dir)
-    cal_src = _calibration(cfg.calibration, fit.method)  # a bad file is refused before any work
+    cal_src = resolve_calibration(cfg.calibration, fit.method)  # a bad file is refused before any work
     # result.json holds the sequence's absolute path; a relative one (earlier versions)
     # is found against the working directory, then the fit folder (read_fit).
     seq = Path(seq_path) if seq_path is not None else fit.sequence

@@ -458,9 +458,92 @@ def _example(sec: Section, root: Path, rows: list[dict[str, Any]]) -> None:
         posterior_section(sec.section(f"Shape posterior: {d.name}"), d)
 
 
+#: The interval kinds of a held-out calibration evaluation, in the report's order.
+INTERVALS = (("calibrated", "calibrated (ahs sample's default)"), ("mcmc", "MCMC (emcee), its own quantiles"),
+             ("laplace", "Laplace, its own quantiles"), ("conformal", "split conformal"))
+
+
+def _rate(cv: dict[str, Any] | None) -> str:
+    """"hits / n = rate [lo, hi]" of a coverage record (:class:`ahs.infer.calibration.Coverage`)."""
+    if not cv or not cv.get("n"):
+        return "–"
+    lo, hi = cv["ci95"]
+    return f"{cv['hits']}/{cv['n']} = {cv['rate']:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def _interval_rows(ev: dict[str, Any]) -> list[list[Any]]:
+    rows = []
+    for tag, label in INTERVALS:
+        r = ev.get(tag)
+        if not isinstance(r, dict) or "0.9" not in r:
+            continue
+        rows.append([label, _rate(r["0.5"]["coverage"]), _rate(r["0.9"]["coverage"]), r["0.9"]["median_half_width"],
+                     r["0.9"]["mean_interval_score"]])
+    return rows
+
+
+def held_out_sections(sec: Section, root: Path, method: str, ev: dict[str, Any]) -> None:
+    """Coverage of every bone and derived length of one method's fits on the study's
+    subjects, per interval kind, overall and by condition
+    (:func:`ahs.study.summary.calibration_evaluation`)."""
+    s = sec.section(f"Coverage per bone and per derived length: {_method(method)}")
+    allv = ev.get("all", {})
+    bones, qs = allv.get("bones", {}), allv.get("quantities", {})
+    cal = bones.get("calibrated", {}).get("0.9", {})
+    lead = (f"{bones.get('fits', 0)} sampled fits. For each, the 50 % and 90 % central intervals of every bone length "
+            "of result.json and of the six derived lengths are checked against the simulator's truth; the brackets "
+            "are the exact binomial (Clopper-Pearson) 95 % interval of the coverage itself. Calibration applied: "
+            f"{ev.get('calibration', 'none')}.")
+    if cal:
+        lead += (f" The default of ahs sample (calibrated) holds the true bone length in "
+                 f"{_rate(cal['coverage'])} of cases at 90 % (target 85-95 %) and "
+                 f"{_rate(bones['calibrated']['0.5']['coverage'])} at 50 % (target 40-60 %), with a median 90 % "
+                 f"half-width of {cal['median_half_width']:.2f} mm (target at most 2.5 mm).")
+    s.paragraph(lead)
+    header = ["interval", "holds the truth at 50 %", "holds the truth at 90 %", "median 90 % half-width (mm)",
+              "mean 90 % interval score (mm)"]
+    fm = [None, None, None, ".2f", ".2f"]
+    for part, label in (("bones", "every bone length"), ("quantities", "digit and palm lengths")):
+        if part in allv:
+            s.table(header, _interval_rows(allv[part]), formats=fm, caption=(
+                f"Coverage and sharpness, {label} ({allv[part]['n']} cases). The interval score (Gneiting & Raftery "
+                "2007) is the width plus 20 times the miss: lower is better, and it cannot be gamed by width alone."))
+    png = root / f"held_out_calibration_{method}.png"
+    if png.is_file():
+        s.figure(png, alt="held-out calibration curves and PIT histograms", caption=(
+            "Top: coverage against the nominal level (lines: the central Gaussian interval of each method's mean and "
+            "sd; points with 95 % intervals: the 50 % and 90 % intervals as reported). Bottom: PIT histograms of the "
+            "true bone lengths; flat is calibrated, U-shaped over-confident, a hump under-confident."))
+    by = ev.get("by", {})
+    rows = []
+    for factor, levels in by.items():
+        for lv, e in levels.items():
+            for part in ("bones", "quantities"):
+                r = e.get(part, {}).get("calibrated")
+                if isinstance(r, dict):
+                    rows.append([factor, lv, "bones" if part == "bones" else "derived", e[part]["fits"],
+                                 _rate(r["0.5"]["coverage"]), _rate(r["0.9"]["coverage"]), r["0.9"]["median_half_width"]])
+    if rows:
+        s.table(["condition", "level", "lengths", "fits", "holds the truth at 50 %", "holds the truth at 90 %",
+                 "median 90 % half-width (mm)"], rows, formats=[None, None, None, ".0f", None, None, ".2f"],
+                caption="The calibrated intervals by condition: a calibration learnt on one simulator and 15 frames, "
+                        "applied to the other simulator, to 8 frames and to every sensor.")
+    per = ev.get("per_bone", {})
+    if per:
+        s.table(["bone", "cases", "mean error (mm)", "mean |error| (mm)", "calibrated: in 90 %",
+                 "calibrated: 90 % half-width (mm)", "MCMC: in 90 %"],
+                [[b, r["n"], r["mean_error_mm"], r["mean_abs_error_mm"], r.get("calibrated_in90"),
+                  r.get("calibrated_half_width90_mm"), r.get("mcmc_in90")] for b, r in per.items()],
+                formats=[None, ".0f", "+.2f", ".2f", ".0%", ".2f", ".0%"],
+                caption="Per bone (both hands together): the fit's error (posterior mean minus truth) and the 90 % "
+                        "coverage of the calibrated and the raw MCMC intervals.")
+
+
 def calibration_sections(sec: Section, root: Path, summary: dict[str, Any]) -> None:
+    for method, ev in (summary.get("evaluation") or {}).items():
+        held_out_sections(sec, root, method, ev)
     cov, emp, bias = summary.get("coverage_gaussian", {}), summary.get("coverage_quantile", {}), summary.get("bias", {})
-    s = sec.section("Coverage")
+    s = sec.section("Coverage of the derived lengths (Gaussian summaries)")
     s.paragraph(
         f"{summary.get('subjects', 0)} simulated subjects; for each, the shape posterior's central intervals of the "
         "six derived lengths (five digits, mean metacarpal) are checked against the simulator's truth. A calibrated "

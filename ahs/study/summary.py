@@ -10,7 +10,11 @@ One function per study kind (:data:`SUMMARIES`), each reading the fits'
   far the personalised models of its even and odd frames are apart
   (:func:`split_half_rows`).
 * ``calibration``: coverage of the true digit and metacarpal lengths by the shape
-  posterior's central intervals (MCMC and Laplace), and a calibration curve.
+  posterior's central intervals (MCMC and Laplace), and a calibration curve; and
+  (:func:`calibration_evaluation`) per bone and per derived length, for the posterior's
+  own, the calibrated and the conformal intervals: coverage at 50 % and 90 % with
+  binomial 95 % intervals, sharpness, interval score, calibration curve and PIT, overall
+  and per simulator, frame count, sensor and hand.
 * ``convergence``: energy against LM iteration and time, per correspondence solver.
 """
 
@@ -369,11 +373,76 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
             "median_posterior_sd_mm": float(np.median(sd)) if sd else None}
     fig = calibration_figure(coverage, root / "calibration.png")
     claim(root, "study", root / "calibration.png")
+    fits = fit_rows(cfg, root, seqs)
+    evaluation = calibration_evaluation(cfg, root, fits)
+    for method, ev in (evaluation or {}).items():
+        from ahs.study.figures import held_out_calibration_figure
+
+        png = root / f"held_out_calibration_{method}.png"
+        held_out_calibration_figure(ev["all"], png, title=f"--method {method} fits")
+        claim(root, "study", png)
     summary = {"experiment": cfg.name, "kind": cfg.kind, "version": __version__, "subjects": len(runs),
                "coverage_gaussian": coverage, "coverage_quantile": emp, "bias": bias, "runs": runs,
-               "fits": fit_rows(cfg, root, seqs), "figure": fig.name}
+               "fits": fits, "figure": fig.name, "evaluation": evaluation}
     _write_summary(root, summary)
     return summary
+
+
+#: The conditions (:func:`fit_rows` keys) a calibration study's coverage is broken down by,
+#: where the study has more than one level of them.
+CALIBRATION_FACTORS = ("simulator", "frames", "sensor", "hand")
+
+
+def calibration_evaluation(cfg: ExperimentConfig, root: Path, fits: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Per fit method, the coverage, sharpness and interval score of every bone and
+    derived length of the study's sampled fits (:func:`ahs.infer.calibration.evaluate`):
+    overall, per :data:`CALIBRATION_FACTORS` level, and per bone (sides merged).
+
+    The calibrated and conformal intervals are those of the calibration ``ahs sample``
+    applied under the study's ``[sample]`` settings (``calibration``, by default the one
+    shipped for the fit's method), so the study scores exactly what its users got.
+
+    Returns:
+        {method: {"calibration": where it came from (or why there is none), "all",
+        "by": {factor: {level: ...}}, "per_bone": {bone: ...}}}, or None when no sampled
+        fit has the truth.
+    """
+    from ahs.config import from_dict
+    from ahs.errors import InputError
+    from ahs.infer import calibration as C
+    from ahs.infer.posterior import PosteriorConfig, resolve_calibration
+
+    setting = from_dict(PosteriorConfig, cfg.sample).calibration
+    out: dict[str, Any] = {}
+    for method in cfg.sampled_methods:
+        rows = {r["fit"]: r for r in fits if r["method"] == method}
+        dirs = [root / "fits" / n for n in rows if (root / "fits" / n / "posterior" / "summary.json").is_file()]
+        if not dirs:
+            continue
+        try:
+            cases = C.collect_cases(dirs)
+        except InputError:  # sampled, but without ground truth
+            continue
+        got = resolve_calibration(setting, method)
+        cal, where = got if isinstance(got, tuple) else (None, got)
+        res: dict[str, Any] = {"calibration": where, "all": C.evaluate(cases, cal), "by": {}, "per_bone": {}}
+        for factor in CALIBRATION_FACTORS:
+            values = np.array([str(rows[f][factor]) for f in cases.fit])
+            levels = sorted(set(values), key=lambda v: (len(v), v))
+            if len(levels) > 1:
+                res["by"][factor] = {lv: C.evaluate(cases.select(values == lv), cal) for lv in levels}
+        bones = cases.select(cases.kind == "bone")
+        names = np.array([C.bone_group(g, "bone") for g in bones.group])
+        for name in dict.fromkeys(names):
+            sel = bones.select(names == name)
+            ev = {k: v for k, v in C.evaluate(sel, cal)["bones"].items() if isinstance(v, dict)}
+            err = sel.post["mcmc"]["mean"] - sel.truth
+            res["per_bone"][name] = {"n": int(len(sel)), "mean_error_mm": float(np.mean(err)),
+                                     "mean_abs_error_mm": float(np.mean(np.abs(err))),
+                                     **{f"{m}_in90": r["0.9"]["coverage"]["rate"] for m, r in ev.items()},
+                                     **{f"{m}_half_width90_mm": r["0.9"]["median_half_width"] for m, r in ev.items()}}
+        out[method] = res
+    return out or None
 
 
 SUMMARIES: dict[str, Callable[[ExperimentConfig, Path, list[Any]], dict[str, Any]]] = {

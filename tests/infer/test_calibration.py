@@ -185,6 +185,16 @@ def test_learn_and_check_through_the_commands(tmp_path, rng, capsys):
         for lv in ("0.5", "0.9"):
             assert abs(bones[meth][lv]["coverage"]["rate"] - float(lv)) < 0.08, (meth, lv)
     assert sum(bones["calibrated"]["pit_hist"]) == 600
+    # The raw posterior's PIT piles up at the ends (over-confident), the calibrated one is
+    # flat; their curves say the same at every level.
+    h = bones["mcmc"]["pit_hist"]
+    assert sum(h) == 600 and h[0] + h[-1] > 0.5 * 600
+    assert max(bones["calibrated"]["pit_hist"]) < 2.0 * 60
+    assert bones["calibrated"]["curve"]["levels"] == list(cal.CURVE_LEVELS)
+    for lv, got in zip(cal.CURVE_LEVELS, bones["calibrated"]["curve"]["coverage"]):
+        assert abs(got - lv) < 0.08, lv
+    assert all(got < lv for lv, got in zip(cal.CURVE_LEVELS, bones["mcmc"]["curve"]["coverage"]))
+    assert "curve" not in bones["conformal"]  # defined at the learnt levels only
     text = capsys.readouterr().out
     assert "calibrated" in text and "conformal" in text
     # The file is ahs's: replaced only with --force; a foreign file never.

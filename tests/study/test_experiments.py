@@ -114,6 +114,20 @@ def test_calibration_smoke_reports_coverage(smoke_root):
         assert cov[tag]["n"] == 6 and 0.0 <= cov[tag]["in90"] <= 1.0
         assert len(cov[tag]["curve"]["coverage"]) == 9 and cov[tag]["sd_factor_for_90"] > 0
     assert summary["bias"]["median_posterior_sd_mm"] > 0
+    # Every bone and derived length, scored for each interval kind (held-out protocol).
+    assert set(summary["evaluation"]) == {"both"}
+    ev = summary["evaluation"]["both"]
+    assert ev["calibration"].startswith("default: posterior_calibration_both.json")
+    bones = ev["all"]["bones"]
+    assert bones["fits"] == 1 and bones["n"] == 20 and ev["all"]["quantities"]["n"] == 6
+    for tag in ("mcmc", "laplace", "calibrated", "conformal"):
+        cv = bones[tag]["0.9"]["coverage"]
+        assert cv["n"] == 20 and 0 <= cv["ci95"][0] <= cv["rate"] <= cv["ci95"][1] <= 1
+        assert bones[tag]["0.9"]["median_half_width"] > bones[tag]["0.5"]["median_half_width"] > 0
+    assert len(ev["per_bone"]) == 20 and ev["by"] == {}  # one subject, one condition
+    assert (root / "held_out_calibration_both.png").is_file()
+    html = Path(summary["report"]).read_text()
+    assert "Coverage per bone and per derived length" in html and "Clopper-Pearson" in html
 
 
 def test_personalisation_smoke_fits_held_out_subjects_with_both_simulators(smoke_root):
