@@ -128,10 +128,18 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     raw = doc["bone_lengths_mm_posterior"]
     for name in bone_names:  # the posterior is centred near the fit (a MAP in its neighbourhood)
         assert abs(raw[name]["q50"] - fit_len[name]) < 5 * raw[name]["sd"] + 0.5
-    # This fit is --method correspondence, for which ahs ships no calibration: the
-    # intervals stay the posterior's own, and the summary says why.
-    assert doc["calibration"]["method"] == "none" and "correspondence" in doc["calibration"]["why"]
-    assert doc["bone_lengths_mm"] == raw
+    # This fit is --method correspondence: by default ahs sample applies the calibration
+    # shipped for that method (learnt on its training fits), and says which.
+    from ahs.infer import calibration as cal
+
+    assert doc["calibration"]["method"] == "discrepancy"
+    assert doc["calibration"]["file"] == "default: posterior_calibration_correspondence.json"
+    assert doc["calibration"]["source"]["method"] == "correspondence"
+    shipped = cal.read_calibration(cal.default_calibration_path("correspondence"))
+    for name in bone_names:
+        beta, sig = shipped.bone(name)
+        assert doc["bone_lengths_mm"][name]["mean"] == pytest.approx(raw[name]["mean"] - beta)
+        assert doc["bone_lengths_mm"][name]["sd"] == pytest.approx(np.hypot(raw[name]["sd"], sig))
     ply = read_ply(post / "surface_sd.ply")
     assert ply.face_colors is not None and ply.face_colors.shape == ply.faces.shape
     assert ply.scalars["quality"].shape == (len(ply.vertices),) and np.all(ply.scalars["quality"] >= 0)
@@ -152,8 +160,6 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     assert longer["iterations"] == 180 and longer["n_log_prob_evals"] < 2 * doc["n_log_prob_evals"]
     # A calibration file (learnt on no method in particular) widens every bone: its bias
     # off the posterior mean, its discrepancy sd added in quadrature (ahs.infer.calibration).
-    from ahs.infer import calibration as cal
-
     pc = cal.PosteriorCalibration(cal.Discrepancy({"all": 0.5, "finger2-1": -1.0}, {"all": 1.5, "finger2-1": 2.0}),
                                   cal.Discrepancy({"all": 1.0}, {"all": 3.0}), {}, {"note": "test"})
     cfile = fit.parent / "cal.json"
@@ -175,6 +181,11 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
                  "--calibration", str(cfile)]) == 0
     other = json.loads((post / "summary.json").read_text())
     assert other["calibration"]["method"] == "none" and "--method both" in other["calibration"]["why"]
+    # "none" keeps the posterior's own intervals.
+    assert main(["sample", str(fit), "--steps", "180", "--walkers", "16", "--quiet", "--force",
+                 "--calibration", "none"]) == 0
+    plain = json.loads((post / "summary.json").read_text())
+    assert plain["calibration"]["method"] == "none" and plain["bone_lengths_mm"] == plain["bone_lengths_mm_posterior"]
     # A bad file is refused before any sampling, naming the file.
     cfile.write_text("{}")
     assert main(["sample", str(fit), "--quiet", "--force", "--calibration", str(cfile)]) == 2
