@@ -346,6 +346,17 @@ def comparison_sections(sec: Section, root: Path, summary: dict[str, Any]) -> No
             ["fits"] + _measure_header(summary, keys), table,
             caption="Accuracy and time per " + ("variant and " if multi_variant else "") + "method" +
                     (" and simulator" if multi_sim else "") + ".")
+    dig = [g for g in summary.get("by_method", []) if g.get("digit_signed_mm")]
+    if dig:
+        names = list(dig[0]["digit_signed_mm"])
+        s.table((["variant"] if multi_variant else []) + ["method"] + (["simulator"] if multi_sim else []) + ["fits"]
+                + [f"{d} (mm)" for d in names],
+                [([g["variant"]] if multi_variant else []) + [_method(g["method"])]
+                 + ([g.get("simulator")] if multi_sim else []) + [g["n"]]
+                 + [_ci(g["digit_signed_mm"].get(d) or {}) for d in names] for g in dig],
+                caption="Signed digit-length error (fitted minus true: a digit's three bones summed; palm: the "
+                        "metacarpals' mean), mean [95 % interval over subjects]. A bias shared by the subjects "
+                        "shows as an interval that excludes 0.")
     worse = [r["fit"] for r in rows_all if r.get("beats_scaled_template") is False]
     judged = [r for r in rows_all if isinstance(r.get("beats_scaled_template"), bool)]
     if judged:

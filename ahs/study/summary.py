@@ -124,6 +124,8 @@ def fit_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[dict[st
         # A personalisation worse than not personalising is a defect: every summary flags it.
         beats = ((doc.get("metrics") or {}).get("gt") or {}).get("beats_scaled_template")
         row["beats_scaled_template"] = beats if isinstance(beats, bool) else None
+        digits = ((((doc.get("metrics") or {}).get("gt") or {}).get("bones")) or {}).get("digits_mm")
+        row["digit_signed_mm"] = dict(digits) if isinstance(digits, dict) else None
         post = root / "fits" / name / "posterior" / "summary.json"
         if post.is_file():
             pd = json.loads(post.read_text())
@@ -154,6 +156,11 @@ def _groups(rows: list[dict[str, Any]], by: tuple[str, ...]) -> list[dict[str, A
         g["n"] = len(rs)
         g["measures"] = {m: mean_ci(r[m] for r in rs) for m in MEASURES}
         g["worse_than_scaled_template"] = sum(1 for r in rs if r.get("beats_scaled_template") is False)
+        digs = [r["digit_signed_mm"] for r in rs if r.get("digit_signed_mm")]
+        # Signed digit-length error (fitted - true, a digit's bones summed; "palm": the
+        # metacarpals' mean), mean over the group's fits: the personalisation issue's
+        # per-digit bias target.
+        g["digit_signed_mm"] = ({d: mean_ci(x.get(d) for x in digs) for d in digs[0]} if digs else None)
         out.append(g)
     return out
 

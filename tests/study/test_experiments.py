@@ -8,6 +8,7 @@ import math
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ahs.study.config import load_experiment
@@ -138,6 +139,13 @@ def test_personalisation_smoke_fits_held_out_subjects_with_both_simulators(smoke
         ("correspondence", "template"), ("correspondence", "reference")]
     assert all(r["rest_mean_mm"] is not None and isinstance(r["beats_scaled_template"], bool) for r in summary["runs"])
     assert summary["split"] == "test" and 100 not in {r["subject"] for r in summary["runs"]}
+    # The per-digit bias: each group's signed digit-length errors, the mean of its fits'.
+    for g in summary["by_method"]:
+        runs = [r for r in summary["runs"] if (r["method"], r["simulator"]) == (g["method"], g["simulator"])]
+        assert list(g["digit_signed_mm"]) == ["thumb", "index", "middle", "ring", "little", "palm"]
+        for d, m in g["digit_signed_mm"].items():
+            assert m["mean"] == pytest.approx(np.mean([r["digit_signed_mm"][d] for r in runs]))
+    assert "Signed digit-length error" in Path(summary["report"]).read_text()
 
 
 def test_real_split_half_smoke_compares_the_halves_of_every_real_sequence(smoke_root):
