@@ -150,6 +150,7 @@ from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
 from ahs.model.pose_prior import limit_residuals, prior_residuals
+from ahs.model.shape import digit_of_bone
 
 if TYPE_CHECKING:
     from ahs.fit.lm import BlockPreconditioner
@@ -167,6 +168,7 @@ __all__ = [
     "Problem",
     "posed_instance",
     "BLOCKS",
+    "scale_prior_root",
 ]
 
 #: Names of the terms, in the order of the rows of J.
@@ -231,6 +233,22 @@ class EnergyConfig:
             every entry of kappa).  Measured on the training subjects: 100 for the
             global scale with 5000 for the bone scales gave rest errors 0.56 / 0.83 mm
             against 0.53 / 0.65 mm with the supplement's single weight, so it stays None.
+        scale_digit_share: ``rho`` in [0, 1): the share of each phalanx's prior variance
+            that the bones of one digit have in common (:func:`scale_prior_root`).  0 is
+            the supplement's independent prior on every bone scale.  Hands vary more in
+            how long a whole digit is than in how its length splits between the
+            phalanges (the template simulator's anthropometric subjects: a digit-shared
+            sd of 3 % and a per-bone sd of 2.5 %, ``rho`` = 0.59); with ``rho`` > 0 the
+            prior lets a digit's length follow the data while still holding its
+            phalanges' proportions, which only the finger's bending shows.  An option,
+            not the default: measured on the training subjects (seeds 100-105, 15 frames,
+            500 points, correspondence fits) at 0.59 against 0, template simulator: rest
+            model 0.405 -> 0.397 mm, bone MAE 0.84 -> 0.74 mm, 4 -> 3 of 6 worse than the
+            best-scaled template; reference simulator: rest 0.783 -> 0.777 mm, bone MAE
+            1.70 -> 1.74 mm, the little finger +3.2 -> +3.5 mm.  The reference subjects'
+            bone errors follow their bone-scale draws ``s_b`` (relative error
+            -0.71 (s_b - 1), r = -0.8) equally with either prior: what holds a bone near
+            the template's proportions there is not this prior's independence.
         length_unit: residual length units per metre (100: centimetres).
     """
 
@@ -252,6 +270,7 @@ class EnergyConfig:
     lambda_global_scale: float | None = None
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
+    scale_digit_share: float = 0.0
     length_unit: float = 100.0
 
     def __post_init__(self) -> None:
@@ -263,6 +282,8 @@ class EnergyConfig:
             raise ValueError(f"m2d_sigma_px must be >= 0, got {self.m2d_sigma_px}")
         if not self.m2d_occupied_m >= 0:
             raise ValueError(f"m2d_occupied_m must be >= 0, got {self.m2d_occupied_m}")
+        if not 0.0 <= self.scale_digit_share < 1.0:
+            raise ValueError(f"scale_digit_share must be in [0, 1), got {self.scale_digit_share}")
         for f in dataclasses.fields(self):
             if f.name.startswith("lambda_"):
                 v = getattr(self, f.name)
@@ -350,6 +371,44 @@ def robust_jacobian(g: np.ndarray, dg: np.ndarray, e: np.ndarray) -> np.ndarray:
 _SECOND = {"uu": tab.D_U @ tab.D_U, "uv": tab.D_U @ tab.D_V, "vv": tab.D_V @ tab.D_V}
 
 
+def scale_prior_root(bone_digit: np.ndarray, lambda_scale: float, lambda_global: float,
+                     digit_share: float = 0.0) -> np.ndarray:
+    """The square root ``W`` (S, S), S = 1 + B, of the scale term's information matrix.
+
+    The scale term is ``W (kappa - 1)``, so its energy is ``(kappa - 1)^T W^T W (kappa - 1)``,
+    a Gaussian prior on ``kappa`` of mean 1 (the template) and covariance
+    ``(W^T W)^-1``: the global scale ``kappa_0`` with variance ``1 / lambda_global``, and
+    the bone scales with variance ``sigma^2 = 1 / lambda_scale`` each.  Bones of one digit
+    (``bone_digit`` >= 0 the same) have covariance ``digit_share * sigma^2`` with each
+    other; the wrist and the metacarpals (``bone_digit`` -1) are independent.  With
+    ``digit_share`` 0 this is the supplement's ``sqrt(lambda_scale) (kappa - 1)`` for every
+    entry (Taylor et al. 2014 supplement, sec. 2), exactly.
+
+    Args:
+        bone_digit: (B,) digit of each bone, -1 for none.
+        lambda_scale, lambda_global: the weights (0 gives a zero row: no prior there).
+        digit_share: ``rho`` in [0, 1).
+
+    Returns:
+        (S, S): diagonal but for one upper-triangular block per digit (the transposed
+        Cholesky factor of that block's information matrix); row and column 0 are the
+        global scale.
+    """
+    d = np.asarray(bone_digit, dtype=np.int64)
+    S = 1 + len(d)
+    W = np.zeros((S, S))
+    W[0, 0] = np.sqrt(lambda_global)
+    idx = np.arange(1, S)
+    W[idx, idx] = np.sqrt(lambda_scale)
+    if digit_share > 0 and lambda_scale > 0:
+        for g in np.unique(d[d >= 0]):
+            cols = 1 + np.flatnonzero(d == g)
+            k = len(cols)
+            cov = ((1.0 - digit_share) * np.eye(k) + digit_share * np.ones((k, k))) / lambda_scale
+            W[np.ix_(cols, cols)] = np.linalg.cholesky(np.linalg.inv(cov)).T  # W_g^T W_g = cov^-1
+    return W
+
+
 @dataclass(frozen=True, eq=False)
 class EnergyModel:
     """Everything of the hand model the energy needs, computed once.
@@ -378,6 +437,7 @@ class EnergyModel:
     regressor: JointRegressor
     m2d_cols: np.ndarray | None = None
     m2d_w: np.ndarray | None = None
+    bone_digit: np.ndarray | None = None  # (B,) digit 0..4 of each bone, -1 for wrist and metacarpals
 
     @property
     def n_vertices(self) -> int:
@@ -440,6 +500,7 @@ def _energy_model(model: Any) -> EnergyModel:
         regressor=build_regressor(t.vertices, model.skeleton),
         m2d_cols=support[keep],
         m2d_w=m2d_w,
+        bone_digit=digit_of_bone(t.bone_names),
     )
     _EM_CACHE[key] = (model, em)
     return em
@@ -662,6 +723,9 @@ class Problem:
         self.use_instances = bool(use_instances)
         em = self.em
         self.M, self.S, self.P, self.N = em.n_vertices, em.n_shape, em.n_pose, len(self.points)
+        digits = em.bone_digit if em.bone_digit is not None else np.full(self.S - 1, -1)
+        self.scale_root = scale_prior_root(digits, config.lambda_scale, config.global_scale_weight,
+                                           config.scale_digit_share)
         self.layout = Layout.build(active, self.M, self.S, self.F, self.P, self.N, self.use_instances)
         self.frame_slices = [np.flatnonzero(self.point_frame == f) for f in range(self.F)]
         U = np.ones(self.P)
@@ -780,13 +844,13 @@ class Problem:
         rs["motion"] = np.concatenate(parts) if parts else np.zeros(0)
 
         # Scale.
-        ssc = np.full(self.S, np.sqrt(cfg.lambda_scale))
-        ssc[0] = np.sqrt(cfg.global_scale_weight)
-        rs["scale"] = ssc * (state.kappa - 1.0)
+        Wk = self.scale_root
+        rs["scale"] = Wk @ (state.kappa - 1.0)
         if jacobian:
             kc = self._col("kappa", np.arange(self.S))
             if kc is not None:
-                coos["scale"].add(np.arange(self.S), kc, ssc)
+                rr, cc = np.nonzero(Wk)
+                coos["scale"].add(rr, kc[cc], Wk[rr, cc])
 
         # Stack.
         term_rows, o = {}, 0

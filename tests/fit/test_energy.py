@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -469,3 +471,44 @@ def test_the_point_rows_of_the_jacobian_store_no_explicit_zeros(hand, rng):
     fd = (r_plus - r_minus)[rows] / 2.0
     np.testing.assert_allclose(sub @ d, fd, rtol=1e-4, atol=1e-9 * np.abs(fd).max() + 1e-12)
 
+
+
+def test_scale_prior_root_is_the_supplements_prior_at_no_share_and_the_digit_covariance_otherwise(hand, rng):
+    em = en.EnergyModel.from_hand(hand)
+    d = em.bone_digit
+    W0 = en.scale_prior_root(d, 1000.0, 50.0, 0.0)
+    assert np.array_equal(W0, np.diag(np.r_[np.sqrt(50.0), np.full(len(d), np.sqrt(1000.0))]))
+    rho = 0.59
+    W = en.scale_prior_root(d, 1000.0, 50.0, rho)
+    cov = np.linalg.inv(W.T @ W)
+    # The covariance the docstring promises: variance 1/lambda per bone, rho/lambda between
+    # two bones of one digit, 0 across digits and for the wrist and metacarpals.
+    same = (d[:, None] == d[None, :]) & (d[:, None] >= 0)
+    want = np.where(same, rho / 1000.0, 0.0)
+    np.fill_diagonal(want, 1.0 / 1000.0)
+    assert np.allclose(cov[1:, 1:], want, rtol=1e-9, atol=1e-15)
+    assert cov[0, 0] == pytest.approx(1.0 / 50.0) and np.all(cov[0, 1:] == 0)
+    assert sorted(set(d[d >= 0])) == [0, 1, 2, 3, 4] and np.sum(d < 0) == 5  # wrist, 4 metacarpals
+    # A whole digit longer costs less than one of its phalanges alone, per unit of length.
+    k = np.zeros(len(d) + 1)
+    k[1 + np.flatnonzero(d == 2)] = 0.05
+    one = np.zeros(len(d) + 1)
+    one[1 + np.flatnonzero(d == 2)[0]] = 0.05 * np.sqrt(3.0)
+    assert np.sum((W @ k) ** 2) < 0.5 * np.sum((W @ one) ** 2)
+    # In the problem: the term's residual is W (kappa - 1) and its Jacobian W.
+    prob, st = small_problem(hand, rng)
+    cfg = dataclasses.replace(prob.cfg, scale_digit_share=rho)
+    prob2 = en.Problem(hand, prob.points, prob.normals, prob.point_frame, prob.F, cfg, en.BLOCKS, True,
+                       frame_gaps=prob.frame_gaps)
+    ev = prob2.evaluate(st, True)
+    sl = ev["term_rows"]["scale"]
+    assert np.allclose(ev["r"][sl], prob2.scale_root @ (st.kappa - 1.0))
+    lay = prob2.layout
+    kc = slice(lay.offsets["kappa"], lay.offsets["kappa"] + lay.sizes["kappa"])
+    assert np.allclose(ev["J"][sl][:, kc].toarray(), prob2.scale_root)
+    d_ = np.zeros(lay.n)
+    d_[kc] = 0.05 * rng.standard_normal(lay.sizes["kappa"])
+    fd, an = fd_check(prob2, st, d_, ev)
+    assert np.allclose(fd[sl], an[sl], atol=1e-7)
+    with pytest.raises(ValueError, match="scale_digit_share"):
+        en.EnergyConfig(scale_digit_share=1.0)
