@@ -130,6 +130,17 @@ scale      sqrt(lambda_scale) (kappa - 1), the supplement's 1000 for every entry
            worse (template-simulator bone MAE 0.40 -> 0.62, 0.58 -> 0.84, 0.64 -> 0.94
            mm; reference rest 0.68 -> 0.96 mm on one), so it is not the default.
            lambda_scale 100 gave no more on the training subjects.
+           On the reference simulator a fitted bone keeps about two thirds of its
+           departure from the template's proportions: over the 12 held-out ``both``
+           fits of the uncertainty study, relative error = -0.68 (s_b - 1), r = -0.82,
+           s_b the subject's drawn bone scale (metacarpals -0.35, phalanges -0.75 to
+           -0.8); the template and the reference hand have the same bone lengths at
+           unit factors, so it is the fit.  Not the cause, each measured on the
+           training subjects 100-105 (correspondence fits; reference bone MAE 1.70 mm
+           and the slope -0.71 in every case): a digit-shared prior
+           (``scale_digit_share`` 0.59: 1.74 mm), lambda_skeleton 5 and 50 (1.71, 1.73
+           mm), no stopping rule (the shape stage ran 23-43 iterations, not 15: 1.70
+           mm), no instance meshes (1.70 mm).
 
 All term functions are pure; :class:`Problem` assembles them into one sparse J.
 The Jacobians are checked against central differences in tests/fit/test_energy.py.
