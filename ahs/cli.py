@@ -417,11 +417,13 @@ def _calibrate_check(args: argparse.Namespace) -> int:
     cases = cal.collect_cases(args.roots)
     methods = sorted(set(cases.method))
     if args.calibration == "default":
-        if len(methods) != 1 or not cal.default_calibration_path(methods[0]).is_file():
+        from ahs.infer.posterior import resolve_calibration
+
+        got = resolve_calibration("default", methods[0]) if len(methods) == 1 else None
+        if not isinstance(got, tuple):
             raise InputError(f"fits of --method {', '.join(methods) or '?'}: no shipped calibration for them "
                              "(pass --calibration FILE or none)")
-        path = cal.default_calibration_path(methods[0])
-        calib = cal.read_calibration(path)
+        calib, path = got[0], cal.default_calibration_path(methods[0])
     res = cal.evaluate(cases, calib)
     print(f"{'':12s}{'method':12s}{'50 % interval holds truth':>34s}{'90 % interval holds truth':>34s}"
           f"{'half-width 90 % (mm)':>22s}")

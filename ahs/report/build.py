@@ -499,7 +499,7 @@ def held_out_sections(sec: Section, root: Path, method: str, ev: dict[str, Any])
     (:func:`ahs.study.summary.calibration_evaluation`)."""
     s = sec.section(f"Coverage per bone and per derived length: {_method(method)}")
     allv = ev.get("all", {})
-    bones, qs = allv.get("bones", {}), allv.get("quantities", {})
+    bones = allv.get("bones", {})
     cal = bones.get("calibrated", {}).get("0.9", {})
     lead = (f"{bones.get('fits', 0)} sampled fits. For each, the 50 % and 90 % central intervals of every bone length "
             "of result.json and of the six derived lengths are checked against the simulator's truth; the brackets "
@@ -537,8 +537,8 @@ def held_out_sections(sec: Section, root: Path, method: str, ev: dict[str, Any])
     if rows:
         s.table(["condition", "level", "lengths", "fits", "holds the truth at 50 %", "holds the truth at 90 %",
                  "median 90 % half-width (mm)"], rows, formats=[None, None, None, ".0f", None, None, ".2f"],
-                caption="The calibrated intervals by condition: a calibration learnt on one simulator and 15 frames, "
-                        "applied to the other simulator, to 8 frames and to every sensor.")
+                caption="The calibrated intervals by condition (simulator, frame count, sensor, hand of the "
+                        "study's sequences): whether one calibration serves them all.")
     per = ev.get("per_bone", {})
     if per:
         s.table(["bone", "cases", "mean error (mm)", "mean |error| (mm)", "calibrated: in 90 %",

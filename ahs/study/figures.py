@@ -50,6 +50,12 @@ def convergence_figure(curves: dict[str, list[dict[str, Any]]], path: str | Path
     return path
 
 
+#: How the calibration figures name and colour each kind of interval (Okabe & Ito 2008).
+INTERVAL_LABELS = {"mcmc": "MCMC (emcee)", "laplace": "Laplace", "calibrated": "calibrated (ahs sample's default)",
+                   "conformal": "split conformal"}
+INTERVAL_COLOURS = {"mcmc": "#0072B2", "laplace": "#D55E00", "calibrated": "#009E73", "conformal": "#CC79A7"}
+
+
 def calibration_figure(coverage: dict[str, Any], path: str | Path) -> Path:
     """Empirical coverage of the true quantities against the nominal level of the
     central interval, for the MCMC posterior and the Laplace approximation.
@@ -61,13 +67,12 @@ def calibration_figure(coverage: dict[str, Any], path: str | Path) -> Path:
     path = Path(path)
     fig, ax = plt.subplots(figsize=(5, 5), constrained_layout=True)
     ax.plot([0, 1], [0, 1], color="0.5", lw=1, ls="--", label="perfect calibration")
-    colours = {"mcmc": "#0072B2", "laplace": "#D55E00", "calibrated": "#009E73"}
     labels = {"mcmc": "MCMC (emcee)", "laplace": "Laplace (Gauss-Newton at the MAP)",
               "calibrated": "calibrated (MCMC + learnt discrepancy)"}
     for tag, c in sorted(coverage.items()):
         cur = c.get("curve", {})
         if cur.get("coverage"):
-            ax.plot(cur["levels"], cur["coverage"], "o-", color=colours.get(tag), ms=4,
+            ax.plot(cur["levels"], cur["coverage"], "o-", color=INTERVAL_COLOURS.get(tag), ms=4,
                     label=f"{labels.get(tag, tag)} (n = {c.get('n', 0)})")
     ax.set_xlabel("nominal level of the central interval")
     ax.set_ylabel("fraction of true values inside")
@@ -79,12 +84,6 @@ def calibration_figure(coverage: dict[str, Any], path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-#: How the calibration figures name and colour each kind of interval (Okabe & Ito 2008).
-INTERVAL_LABELS = {"mcmc": "MCMC (emcee)", "laplace": "Laplace", "calibrated": "calibrated (ahs sample's default)",
-                   "conformal": "split conformal"}
-INTERVAL_COLOURS = {"mcmc": "#0072B2", "laplace": "#D55E00", "calibrated": "#009E73", "conformal": "#CC79A7"}
 
 
 def held_out_calibration_figure(evaluation: dict[str, Any], path: str | Path, title: str = "") -> Path:

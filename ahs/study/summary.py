@@ -323,7 +323,7 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
     calibration curve."""
     from scipy.stats import norm
 
-    from ahs.study.figures import calibration_figure
+    from ahs.study.figures import calibration_figure, held_out_calibration_figure
 
     levels = np.round(np.arange(0.1, 1.0, 0.1), 2)
     per: dict[str, dict[str, list[float]]] = {}
@@ -383,8 +383,6 @@ def summarise_calibration(cfg: ExperimentConfig, root: Path, seqs: list[Any]) ->
     fits = fit_rows(cfg, root, seqs)
     evaluation = calibration_evaluation(cfg, root, fits)
     for method, ev in (evaluation or {}).items():
-        from ahs.study.figures import held_out_calibration_figure
-
         png = root / f"held_out_calibration_{method}.png"
         held_out_calibration_figure(ev["all"], png, title=f"--method {method} fits")
         claim(root, "study", png)
