@@ -62,6 +62,8 @@ trial step, accepted or not, is one iteration); ``time_budget_s``; damping above
 
 from __future__ import annotations
 
+import contextlib
+
 import math
 import sys
 import time
@@ -101,6 +103,11 @@ class LMConfig:
             where rejections at growing damping mean the noise floor is reached.
         patience: accepted steps in a row that must satisfy ``converged`` (see
             :func:`levenberg_marquardt`) before it stops.
+        solve_threads: BLAS threads of the linear solve (0: whatever the caller set).
+            The render fit runs with one BLAS thread so that OpenBLAS's idle threads
+            do not take the cores from Embree's BVH builds, but its dense Cholesky is
+            the largest single cost of its iteration: measured on the bench's 3288
+            unknowns, 345 ms at one thread, 225 ms at two.
         mu_min: floor of the damping after an accepted step.  After a long run of
             good steps Nielsen's rule drives mu to ~1e-13; the first rejected step
             then costs many doublings (each one a wasted iteration) before the damping
@@ -122,8 +129,11 @@ class LMConfig:
     max_rejections: int = 0
     mu_min: float = 0.0
     patience: int = 2
+    solve_threads: int = 0
 
     def __post_init__(self) -> None:
+        if self.solve_threads < 0:
+            raise ValueError(f"solve_threads must be >= 0, got {self.solve_threads}")
         if self.linear_solver not in ("splu", "cg", "auto"):
             raise ValueError("linear_solver must be 'splu', 'cg' or 'auto'")
 
@@ -422,6 +432,15 @@ def _split_columns(J: sp.csr_matrix, n1: int) -> tuple[sp.csr_matrix, sp.csr_mat
     return J1, J2
 
 
+def _blas_threads(n: int) -> Any:
+    """A context with ``n`` BLAS threads (``n = 0``: no change)."""
+    if n <= 0:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=n, user_api="blas")
+
+
 def solve_damped(
     J: sp.csr_matrix,
     g: np.ndarray,
@@ -635,18 +654,19 @@ def levenberg_marquardt(
                 D = column_norms2(J, Tm)
             D = np.maximum(D, 1e-12 * max(D.max(initial=0.0), 1e-300))
         try:
-            if matrix_free:
-                delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
-            else:
-                delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
-                                     precond_blocks, Tm, cache)
+            with _blas_threads(config.solve_threads):
+                if matrix_free:
+                        delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
+                else:
+                    delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
+                                         precond_blocks, Tm, cache)
         except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             if isinstance(exc, ValueError) and "point" in str(exc):
                 raise
             delta = np.full(J.shape[1], np.nan)
         tim["solve"] += time.perf_counter() - ts
         accepted = False
-        E_new = math.nan
+        E_new = pred = math.nan
         if Tm is not None:
             delta = Tm @ delta
         if clip_step is not None and np.all(np.isfinite(delta)):
@@ -694,6 +714,7 @@ def levenberg_marquardt(
             "accepted": accepted,
             "mu": mu,
             "step_norm": step,
+            "predicted": pred,
             "time_s": time.perf_counter() - t0,
             "terms": dict(ev.get("terms", {})),
         }

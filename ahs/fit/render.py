@@ -146,19 +146,25 @@ class RenderFitter:
         from ahs.config import to_dict
         from threadpoolctl import threadpool_limits
 
+        from threadpoolctl import threadpool_info
+
         t0 = time.perf_counter() if t0 is None else t0
+        # The linear solve gets the BLAS threads the caller allows (a study worker
+        # allows one); the rest runs on one.
+        solve_threads = max((int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"),
+                            default=1)
         # One BLAS thread: OpenBLAS threads spin after each call and take the cores
         # from Embree's BVH build (measured: a build 15 -> 30 ms on 2 cores).
         with threadpool_limits(limits=1, user_api="blas"):
-            return self._fit(prob, init, t0, to_dict)
+            return self._fit(prob, init, t0, to_dict, solve_threads)
 
-    def _fit(self, prob: RenderProblem, init: FitParams, t0: float, to_dict) -> FitOutcome:
+    def _fit(self, prob: RenderProblem, init: FitParams, t0: float, to_dict, solve_threads: int = 0) -> FitOutcome:
         cfg = self.config
         state = prob.initial_state(init)
         t1 = time.perf_counter()
         ev0 = prob.evaluate(state, False)
         lm_cfg = LMConfig(max_iterations=cfg.iterations, mu0=cfg.mu0, ftol=cfg.ftol,
-                          max_rejections=cfg.max_rejections,
+                          max_rejections=cfg.max_rejections, solve_threads=solve_threads,
                           time_budget_s=cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf"))
         mode = jacobian_mode(cfg.jacobian, prob, cfg.explicit_max_rows)
 
