@@ -140,7 +140,25 @@ scale      sqrt(lambda_scale) (kappa - 1), the supplement's 1000 for every entry
            and the slope -0.71 in every case): a digit-shared prior
            (``scale_digit_share`` 0.59: 1.74 mm), lambda_skeleton 5 and 50 (1.71, 1.73
            mm), no stopping rule (the shape stage ran 23-43 iterations, not 15: 1.70
-           mm), no instance meshes (1.70 mm).
+           mm), no instance meshes (1.70 mm), a lighter core L2 (``lambda_core_l2`` 50
+           and 20: 1.75, 1.79 mm).
+           The signed bias (fitted bones +0.75 mm on average there) follows the
+           subject's palm width ``p``: the global scale's relative error is 0.26 (p - 1)
+           (r = 0.90 over the 12 held-out reference fits; 0.44-0.48, r = 0.83-0.91, on
+           the template simulator, whose palm width is :mod:`ahs.model.shape`'s own),
+           so a wide palm makes the whole hand, and every bone, longer.  Reference
+           subject 101 (p = 1.11) re-simulated with p = 1: global scale error +4.1 ->
+           +0.6 %, signed bone error +2.18 -> +1.21 mm; with the template's
+           proportions (only its global scale kept): +0.3 mm.  The core could take the
+           width on, and does not: with the palm-width and digit-thickness modes of
+           :func:`ahs.model.shape.apply_shape` minimised out of the core's L2 reference,
+           and of its ARAP reference too, the fitted core kept the template's width
+           (mode amplitude -0.004 against the true -0.06 on template subject 104, whose
+           error stayed -0.81 mm).  What the core cannot carry is the skeleton: the
+           joints are a function of ``kappa`` alone, so a narrower core palm leaves the
+           fingers turning about the template's knuckles, which the bent frames see.
+           Palm width belongs in the kinematic shape (joints moving with it, as
+           :func:`ahs.model.shape.apply_shape` moves them), not in this prior.
 
 All term functions are pure; :class:`Problem` assembles them into one sparse J.
 The Jacobians are checked against central differences in tests/fit/test_energy.py.

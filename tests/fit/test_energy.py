@@ -237,9 +237,9 @@ def _linear_toy(rng, n_pts=60, n_glob=7, k=3):
     return A, b, point_rows
 
 
-@pytest.mark.parametrize("solver", ["splu", "cg"])
+@pytest.mark.parametrize("solver,threads", [("splu", 0), ("cg", 0), ("splu", 2)])
 @pytest.mark.parametrize("schur", [True, False])
-def test_lm_linear_gaussian_exact(rng, solver, schur):
+def test_lm_linear_gaussian_exact(rng, solver, schur, threads):
     A, b, point_rows = _linear_toy(rng)
     x_star = np.linalg.lstsq(A.toarray(), b, rcond=None)[0]
     n_pts = len(point_rows)
@@ -253,10 +253,13 @@ def test_lm_linear_gaussian_exact(rng, solver, schur):
 
     res = lm.levenberg_marquardt(
         evaluate, lambda x, d: x + d, np.zeros(A.shape[1]),
-        lm.LMConfig(max_iterations=30, linear_solver=solver, cg_rtol=1e-12, cg_maxiter=2000, ftol=1e-15),
+        lm.LMConfig(max_iterations=30, linear_solver=solver, cg_rtol=1e-12, cg_maxiter=2000, ftol=1e-15,
+                    solve_threads=threads),
         n_point_blocks=n_pts if schur else 0, callback=None,
     )
     assert np.allclose(res.state, x_star, atol=1e-7)
+    # Every trial step records the decrease the linear model predicted for it.
+    assert all(h["predicted"] > 0 for h in res.history if h["accepted"])
     assert res.iterations <= 30
     assert all(h["energy"] >= res.energy - 1e-12 for h in res.history)
 
@@ -512,3 +515,4 @@ def test_scale_prior_root_is_the_supplements_prior_at_no_share_and_the_digit_cov
     assert np.allclose(fd[sl], an[sl], atol=1e-7)
     with pytest.raises(ValueError, match="scale_digit_share"):
         en.EnergyConfig(scale_digit_share=1.0)
+
