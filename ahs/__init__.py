@@ -11,7 +11,7 @@ The Python API (:mod:`ahs.api`) is importable from here: :func:`fit_sequence`,
 first use, so ``import ahs`` stays light.
 """
 
-__version__ = "0.1.0"
+from ahs.version import __version__
 
 __all__ = ["__version__", "fit_sequence", "fit_depth", "read_fit", "read_sequence", "sample_posterior",
            "simulate_sequence", "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]

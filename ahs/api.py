@@ -35,7 +35,7 @@ from ahs.errors import InputError
 from ahs.fit.result import FitResult, read_fit
 from ahs.io.sequence import Sequence, read_sequence
 from ahs.model.hand import HandModel, load_hand
-from ahs.sensor.camera import Intrinsics
+from ahs.imaging.camera import Intrinsics
 
 __all__ = ["fit_sequence", "fit_depth", "read_fit", "read_sequence", "sample_posterior", "simulate_sequence",
            "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]
@@ -80,7 +80,7 @@ def fit_depth(depth_m: npt.ArrayLike, intrinsics: Intrinsics, handedness: str | 
     Args:
         depth_m: (N, H, W) z-depth in metres, 0 (or NaN) where there is no measurement;
             H, W those of ``intrinsics``.
-        intrinsics: the camera (:class:`ahs.sensor.camera.Intrinsics`).
+        intrinsics: the camera (:class:`ahs.imaging.camera.Intrinsics`).
         handedness: "left" or "right"; None: the intrinsics' (and "left" with a warning
             where it has none).
         method, config, overrides, quiet: as :func:`fit_sequence`.

@@ -88,7 +88,7 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
     from ahs.fit.metrics import true_params
     from ahs.model.hand import load_hand
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
-    from ahs.sensor.variant import ensure_variant
+    from ahs.imaging.variant import ensure_variant
 
     variant = ensure_variant(None)
     if threads is not None:
@@ -469,8 +469,8 @@ def bench_fit(frames: Sequence[int] = (15, 5), method: str = "both", simulator: 
     from ahs.errors import InputError
     from ahs.fit import result as fit_result
     from ahs.fit.run import METHODS, load_fit_config, run_fit
-    from ahs.sensor.presets import load_preset
-    from ahs.sensor.variant import ensure_variant
+    from ahs.imaging.presets import load_preset
+    from ahs.imaging.variant import ensure_variant
 
     if method not in METHODS:
         raise InputError(f"unknown method {method!r} (expected {', '.join(METHODS)})")

@@ -14,7 +14,7 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from ahs import __version__
+from ahs.version import __version__
 from ahs.errors import InputError
 
 
@@ -42,8 +42,8 @@ def _build_parser() -> argparse.ArgumentParser:
     from ahs.bench import FIT_SIMULATORS
     from ahs.export import HANDS, POSES
     from ahs.fit.types import JACOBIANS, LIKELIHOOD_KINDS, METHODS
-    from ahs.sensor.camera import HANDEDNESS
-    from ahs.sensor.presets import preset_names
+    from ahs.imaging.camera import HANDEDNESS
+    from ahs.imaging.presets import preset_names
     from ahs.sensor.spec_checks import BACKGROUNDS, NOISES
     from ahs.study.config import SIMULATORS
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ahs import __version__
+from ahs.version import __version__
 from ahs.errors import InputError
 from ahs.io.atomic import atomic_dir, write_json
 from ahs.io.outputs import check_output

@@ -173,11 +173,10 @@ def lm_display(prefix: str = "ahs fit", quiet: bool = False
     On a terminal (level NORMAL): one live line per fit, ``<prefix> <stage>`` with the
     iteration count and the energy of the last accepted step.  At level VERBOSE, or
     where the display is not shown: a line per iteration at VERBOSE
-    (:func:`ahs.fit.lm.format_progress`), nothing at NORMAL.  ``quiet``: (None, no-op).
+    (:func:`format_progress`), nothing at NORMAL.  ``quiet``: (None, no-op).
     """
     if quiet or level() == QUIET:
         return None, lambda: None
-    from ahs.fit.lm import format_progress
 
     verbose = level() >= VERBOSE
     if not verbose and not live():
@@ -203,3 +202,18 @@ def lm_display(prefix: str = "ahs fit", quiet: bool = False
         state["bar"] = state["stage"] = None
 
     return callback, close
+
+
+def format_progress(entry: dict[str, Any]) -> str:
+    """One LM history entry as a line: iteration (+ accepted, - rejected), energy,
+    damping, time since the fit began, and the energy terms."""
+    terms = " ".join(f"{k}={v:.4g}" for k, v in entry.get("terms", {}).items() if v)
+    flag = "+" if entry.get("accepted") else "-"
+    stage = f" {entry['stage']}" if "stage" in entry else ""
+    return (f"LM{stage} {entry['iteration']:3d}{flag} E={entry['energy']:.6g} mu={entry['mu']:.2e} "
+            f"t={entry['time_s']:.2f}s {terms}").rstrip()
+
+
+def print_progress(entry: dict[str, Any]) -> None:
+    """Default progress line on stderr (:func:`format_progress`)."""
+    print(format_progress(entry), file=sys.stderr, flush=True)

@@ -79,7 +79,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from ahs.errors import InputError
 from ahs.io.sequence import Sequence
-from ahs.sensor.camera import Intrinsics, pixel_area_m2
+from ahs.imaging.camera import Intrinsics, pixel_area_m2
 
 SIDECAR = "segment.json"
 

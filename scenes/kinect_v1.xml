@@ -10,7 +10,7 @@
   structured-light pattern still resolves; Khoshelham & Elberink, Sensors 2012).
   Depth unit 1 mm (OpenNI / Kinect SDK millimetre depth maps).
 
-  ahs.sensor.presets reads the <default> parameters below and derives fx, fy, cx, cy
+  ahs.imaging.presets reads the <default> parameters below and derives fx, fy, cx, cy
   from the perspective sensor exactly as Mitsuba does:
     fx = fy = width / (2 tan(fov / 2))          (fov_axis = x)
     cx = width  / 2 - principal_point_offset_x * width - 0.5

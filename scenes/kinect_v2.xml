@@ -8,7 +8,7 @@
   horizontal field of view 2 atan(256 / 365) = 70.1 deg matches Microsoft's 70.6 x 60 deg.
   Range 0.5 - 4.5 m (Microsoft Kinect for Windows v2 specification). Depth unit 1 mm.
 
-  See kinect_v1.xml for how ahs.sensor.presets derives the intrinsics and how the aov
+  See kinect_v1.xml for how ahs.imaging.presets derives the intrinsics and how the aov
   depth converts to z-depth.
 -->
 <scene version="3.0.0">

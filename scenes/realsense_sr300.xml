@@ -10,7 +10,7 @@
   Depth unit 0.125 mm (1/8 mm; Zabatani et al., "Intel RealSense SR300 Coded Light
   Depth Camera", IEEE TPAMI 42(10), 2020: "0.125mm depth resolution").
 
-  See kinect_v1.xml for how ahs.sensor.presets derives the intrinsics and how the aov
+  See kinect_v1.xml for how ahs.imaging.presets derives the intrinsics and how the aov
   depth converts to z-depth.
 -->
 <scene version="3.0.0">

@@ -150,7 +150,7 @@ def test_bare_ahs_prints_the_help_and_exits_0(capsys):
 def test_an_enumerated_option_lists_its_values_in_one_line(argv, option, capsys):
     from ahs.fit.types import LIKELIHOOD_KINDS, METHODS
     from ahs.export import HANDS
-    from ahs.sensor.presets import preset_names
+    from ahs.imaging.presets import preset_names
     from ahs.sensor.spec_checks import BACKGROUNDS, NOISES
 
     allowed = {"--sensor": preset_names(), "--noise": NOISES, "--background": BACKGROUNDS, "--hand": HANDS,
@@ -165,7 +165,7 @@ def test_an_enumerated_option_lists_its_values_in_one_line(argv, option, capsys)
 
 def test_every_enumerated_value_parses():
     from ahs.cli import _build_parser
-    from ahs.sensor.presets import preset_names
+    from ahs.imaging.presets import preset_names
     from ahs.sensor.spec_checks import BACKGROUNDS, NOISES
 
     p = _build_parser()

@@ -43,7 +43,7 @@ def test_the_package_list_names_every_subpackage():
 
 def test_a_checkout_uses_its_own_folders():
     from ahs.resources import shipped_dir
-    from ahs.sensor.presets import scenes_dir
+    from ahs.imaging.presets import scenes_dir
 
     assert shipped_dir("scenes") == REPO / "scenes" == scenes_dir()
     assert shipped_dir("experiments") == REPO / "experiments"
@@ -76,7 +76,7 @@ def test_the_wheel_ships_scenes_and_experiments_and_finds_them(wheel, tmp_path):
     zipfile.ZipFile(wheel).extractall(site)
     work = tmp_path / "elsewhere"
     work.mkdir()
-    code = ("import ahs, ahs.resources as r; from ahs.sensor.presets import load_preset; "
+    code = ("import ahs, ahs.resources as r; from ahs.imaging.presets import load_preset; "
             "from ahs.report.mesh_render import preview_scene_path; "
             "print(ahs.__file__); print(r.shipped_dir('experiments') / 'quickstart.toml'); "
             "print(load_preset('kinect_v2').intrinsics.width); print(preview_scene_path())")

@@ -16,9 +16,9 @@ from scipy import ndimage
 from ahs.errors import InputError
 from ahs.io.sequence import read_sequence, write_sequence
 from ahs.segment import SegmentParams, save_masks, segment_frame, segment_sequence
-from ahs.sensor.noise import add_noise, noise_preset
-from ahs.sensor.presets import box_mesh, forearm_mesh, load_preset, wall_mesh
-from ahs.sensor.render import DepthRenderer
+from ahs.imaging.noise import add_noise, noise_preset
+from ahs.imaging.presets import box_mesh, forearm_mesh, load_preset, wall_mesh
+from ahs.imaging.render import DepthRenderer
 from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
 pytest.importorskip("mitsuba")

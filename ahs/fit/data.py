@@ -6,7 +6,7 @@ Per frame:
    caller).  A frame in which the segmenter finds no hand is skipped, not fatal.
 2. **Back-project** every hand pixel with a measurement (camera frame, metres): these
    are ``all_points``, the data of the E_d2m metric.
-3. **Normals** from the depth image (:func:`ahs.sensor.camera.normals_from_depth`,
+3. **Normals** from the depth image (:func:`ahs.imaging.camera.normals_from_depth`,
    central differences, facing the camera); hand pixels without a valid normal (at
    silhouettes and depth discontinuities) are left out of the fit's subsample.
 4. **Subsample** to ``n_points`` with a seeded voxel grid: the voxel size is found by
@@ -41,7 +41,7 @@ from ahs.errors import InputError
 from ahs.fit import forked
 from ahs.fit.types import FitData, FrameData
 from ahs.io.sequence import Sequence, natural_sorted, read_sequence
-from ahs.sensor.camera import normals_from_depth, points_from_depth
+from ahs.imaging.camera import normals_from_depth, points_from_depth
 
 __all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "flying_pixels",
            "DEFAULT_HANDEDNESS", "MIN_POINTS", "FRAME_SELECTIONS"]

@@ -179,6 +179,7 @@ from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
 from ahs.model.pose_prior import limit_residuals, prior_residuals
+from ahs.imaging.camera import project, project_jacobian
 from ahs.model.shape import digit_of_bone
 
 if TYPE_CHECKING:
@@ -1055,8 +1056,8 @@ class Problem:
         z = x[:, 2]
         ok = z > 1e-3
         zs = np.where(ok, z, 1.0)
-        u = sil.fx * x[:, 0] / zs + sil.cx
-        v = sil.fy * x[:, 1] / zs + sil.cy
+        xs = np.column_stack([x[:, :2], zs])  # points behind the camera project from z = 1
+        u, v = project(xs, sil).T
         H, W = sil.inside.shape[1:]
         ci = np.clip(np.floor(u).astype(np.int64), 0, W - 1)
         ri = np.clip(np.floor(v).astype(np.int64), 0, H - 1)
@@ -1079,12 +1080,7 @@ class Problem:
             r_out[k] = w * e
         if not jacobian:
             return
-        zk, xk = zs[k], x[k]
-        Jp = np.zeros((len(k), 2, 3))
-        Jp[:, 0, 0] = sil.fx / zk
-        Jp[:, 0, 2] = -sil.fx * xk[:, 0] / zk**2
-        Jp[:, 1, 1] = sil.fy / zk
-        Jp[:, 1, 2] = -sil.fy * xk[:, 1] / zk**2
+        Jp = project_jacobian(xs[k], sil)
         if sig > 0:
             Jp = np.matmul(robust_jacobian(sg, sdg, e), Jp)
         ck = cols[k]

@@ -37,7 +37,7 @@ frame.  Per frame (:func:`initialise`):
    inside the mask but more than ``front_tol_mm`` in front of the observed depth
    (free-space violations: a hand placed inside out).  The model pixels are those of
    the level-``render_level`` surface rendered with
-   :class:`~ahs.sensor.render.DepthRenderer` at stride ``render_stride``.
+   :class:`~ahs.imaging.render.DepthRenderer` at stride ``render_stride``.
 6. **Temporal consistency**: the hypotheses of all frames are chained by dynamic
    programming (Viterbi) with a pairwise cost ``temporal_weight`` x the rotation angle
    (rad) between neighbouring frames' choices, so that where the scores of two
@@ -326,7 +326,7 @@ class _Scorer:
     """Point-to-surface Cauchy energy plus silhouette and free-space penalties."""
 
     def __init__(self, tpl: _Template, data: FitData, cfg: InitConfig):
-        from ahs.sensor.render import DepthRenderer
+        from ahs.imaging.render import DepthRenderer
 
         self.cfg = cfg
         self.stride = cfg.render_stride

@@ -65,7 +65,6 @@ from __future__ import annotations
 import contextlib
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -75,8 +74,9 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["LMConfig", "LMResult", "column_norms2", "gram", "levenberg_marquardt", "solve_damped", "solve_damped_operator",
-           "print_progress", "format_progress"]
+from ahs.progress import print_progress
+
+__all__ = ["LMConfig", "LMResult", "column_norms2", "gram", "levenberg_marquardt", "solve_damped", "solve_damped_operator"]
 
 
 @dataclass(frozen=True)
@@ -153,21 +153,6 @@ class LMResult:
     reason: str
     history: list[dict[str, Any]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
-
-
-def format_progress(entry: dict[str, Any]) -> str:
-    """One LM history entry as a line: iteration (+ accepted, - rejected), energy,
-    damping, time since the fit began, and the energy terms."""
-    terms = " ".join(f"{k}={v:.4g}" for k, v in entry.get("terms", {}).items() if v)
-    flag = "+" if entry.get("accepted") else "-"
-    stage = f" {entry['stage']}" if "stage" in entry else ""
-    return (f"LM{stage} {entry['iteration']:3d}{flag} E={entry['energy']:.6g} mu={entry['mu']:.2e} "
-            f"t={entry['time_s']:.2f}s {terms}").rstrip()
-
-
-def print_progress(entry: dict[str, Any]) -> None:
-    """Default progress line on stderr (:func:`format_progress`)."""
-    print(format_progress(entry), file=sys.stderr, flush=True)
 
 
 def _point_blocks(J2: sp.csr_matrix, point_rows: np.ndarray, block: int) -> np.ndarray:

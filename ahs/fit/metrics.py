@@ -7,7 +7,7 @@ Without ground truth (usable on real data), as in Tkach et al. 2016/2017:
   surface (exact point-to-triangle distances, ``igl.point_mesh_squared_distance``).
 - :func:`e_m2d`: mean over frames of the mean 2D distance (px) from each rendered
   model pixel outside the sensor's hand silhouette to that silhouette (the model is
-  rendered at full resolution with :class:`~ahs.sensor.render.DepthRenderer`; the
+  rendered at full resolution with :class:`~ahs.imaging.render.DepthRenderer`; the
   distance of a pixel is ``scipy.ndimage.distance_transform_edt`` of the complement of
   the mask, i.e. the Euclidean pixel distance to the nearest silhouette pixel).  The
   mean is over the pixels outside; a frame without rendered pixels outside counts 0.
@@ -121,7 +121,7 @@ def silhouette_overflow(surfaces: Seq[Mesh], data: FitData) -> tuple[float, list
     """E_m2d (mean over frames, px), its per-frame values (px), and per frame the share
     of the model's rendered pixels that fall outside the observed hand mask (0..1; 0
     for a frame where nothing of the model is rendered)."""
-    from ahs.sensor.render import DepthRenderer
+    from ahs.imaging.render import DepthRenderer
 
     _check_frames(surfaces, data)
     per: list[float] = []

@@ -100,7 +100,7 @@ class RenderFitter:
 
     Args:
         config: :class:`RenderConfig`.
-        callback: called with each LM history entry (e.g. :func:`ahs.fit.lm.print_progress`).
+        callback: called with each LM history entry (e.g. :func:`ahs.progress.print_progress`).
     """
 
     name = "render"

@@ -90,7 +90,7 @@ from ahs.fit.data import flying_pixels
 from ahs.fit.types import FitData, FitParams
 from ahs.model import kinematics as kin
 from ahs.model import nearest
-from ahs.sensor.camera import Intrinsics, ray_directions
+from ahs.imaging.camera import Intrinsics, project, project_jacobian, ray_directions
 
 __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem", "RENDER_TERMS",
            "padded_rows", "triangle_supports"]
@@ -112,7 +112,7 @@ class RenderEnergyConfig:
         level: limit-surface samples per patch edge of the rendered tessellation
             (3: 13,896 triangles, the level the fit's surfaces are written at).
         sigma_depth: robust kernel width of the depth and points terms, cm.  0.1 cm is
-            twice the simulated SR300's axial noise at 0.5 m (0.5 mm, :mod:`ahs.sensor.noise`);
+            twice the simulated SR300's axial noise at 0.5 m (0.5 mm, :mod:`ahs.imaging.noise`);
             the supplement's sigma_x = 0.3 cm is the width of correspondence residuals,
             which also carry correspondence and model error.  Measured on simulated
             subjects 5 and 8 (correspondence fit refined): 0.3 cm left the
@@ -252,7 +252,7 @@ def _cosines(z: np.ndarray, hand: np.ndarray, intr: Intrinsics, k: int) -> np.nd
     """``|n . d|`` per strided pixel from the observed depth (Gaussian-smoothed inside the
     hand, sigma 1.5 px, so that sensor noise does not tilt the normals); 1 off the hand,
     NaN on the hand where no normal is defined (a discontinuity within the hand)."""
-    from ahs.sensor.camera import normals_from_depth
+    from ahs.imaging.camera import normals_from_depth
 
     import dataclasses
 
@@ -566,8 +566,8 @@ class RenderProblem:
         return self.prior.retract(state, delta)
 
     def renderer(self, f: int) -> Any:
-        """Frame f's :class:`~ahs.sensor.render.DepthRenderer` (created on first use)."""
-        from ahs.sensor.render import DepthRenderer
+        """Frame f's :class:`~ahs.imaging.render.DepthRenderer` (created on first use)."""
+        from ahs.imaging.render import DepthRenderer
 
         if self._renderers[f] is None:
             self._renderers[f] = DepthRenderer(self.intr, self.cfg.stride)
@@ -613,7 +613,7 @@ class RenderProblem:
             return hit[1]
         q, Vf = self.frame_mesh(state, f)
         r = self.renderer(f)
-        uv = _project(q, self.intr) / self.cfg.stride
+        uv = project(q, self.intr, min_z=1e-6) / self.cfg.stride
         self.counters["renders"] += 1
         if "hand" not in r.names:
             r.add_mesh("hand", q, self.tess.triangles)
@@ -700,16 +700,10 @@ class RenderProblem:
         if len(stri):
             tv = self.tess.triangles[stri]
             h = np.einsum("nk,nkd->nd", sbary, q[tv])
-            z = h[:, 2]
-            fx, fy = self.intr.fx, self.intr.fy
-            uv = np.stack([fx * h[:, 0] / z + self.intr.cx, fy * h[:, 1] / z + self.intr.cy], axis=1)
+            uv = project(h, self.intr)
             sw = np.sqrt(w * cfg.lambda_silhouette) / cfg.sigma_px
             r = sw * (uv - starget)
-            P = np.zeros((len(z), 2, 3))
-            P[:, 0, 0] = fx / z
-            P[:, 0, 2] = -fx * h[:, 0] / (z * z)
-            P[:, 1, 1] = fy / z
-            P[:, 1, 2] = -fy * h[:, 1] / (z * z)
+            P = project_jacobian(h, self.intr)
             rows.add(r.ravel(), np.repeat(stri, 2), np.repeat(sbary, 2, axis=0), (sw * P).reshape(-1, 3))
             terms["silhouette"] = float(np.sum(r * r))
         else:
@@ -939,11 +933,6 @@ class RenderProblem:
         width = cc.shape[1]
         return sp.csr_matrix((vv.ravel(), cc.ravel(), np.arange(nr + 1, dtype=np.int64) * width),
                              shape=(nr, n_cols))
-
-
-def _project(q: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    z = np.maximum(q[:, 2], 1e-6)
-    return np.stack([intr.fx * q[:, 0] / z + intr.cx, intr.fy * q[:, 1] / z + intr.cy], axis=1)
 
 
 def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:

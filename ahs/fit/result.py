@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from ahs import __version__
+from ahs.version import __version__
 from ahs.errors import InputError
 from ahs.fit.types import FitData, FitOutcome, FitParams
 from ahs.io.atomic import atomic_dir
@@ -289,11 +289,11 @@ def joints_document(model: Any, params: FitParams, stems: Any, intrinsics: Any) 
 
     Returns:
         ``{"layout": [21 names], "units": {...}, "frames": {stem: (21, 3) camera frame,
-        metres}, "pixels": {stem: (21, 2) (u, v) as :func:`ahs.sensor.camera.project`},
+        metres}, "pixels": {stem: (21, 2) (u, v) as :func:`ahs.imaging.camera.project`},
         "rest": (21, 3) rest frame (wrist joint at the origin), metres}``.
     """
     from ahs.model.keypoints import KEYPOINTS, keypoint_map, keypoints
-    from ahs.sensor.camera import project
+    from ahs.imaging.camera import project
 
     kmap = keypoint_map(model.template.bone_names)
     frames, pixels = {}, {}

@@ -45,7 +45,7 @@ class DataConfig:
             :func:`ahs.fit.data.select_frames`.
         max_normal_angle_deg: a pixel is left out of the fitted points where the depth
             changes towards a neighbour faster than a surface inclined at this angle to
-            the ray would make it (:func:`ahs.sensor.camera.normals_from_depth`): a
+            the ray would make it (:func:`ahs.imaging.camera.normals_from_depth`): a
             discontinuity, or a grazing or very noisy measurement.  Grazing depth is
             biased inwards on convex surfaces by any lateral blur or jitter of the
             sensor (``E[z(u + d)] = z(u) + z'' s^2 / 2``, and ``z''`` grows as
@@ -162,7 +162,7 @@ def run_fit(
                         max_normal_angle_deg=cfg.data.max_normal_angle_deg)
     model = load_hand(data.handedness, cfg.model.surface)
     if method in ("render", "both"):
-        from ahs.sensor.variant import ensure_variant
+        from ahs.imaging.variant import ensure_variant
 
         ensure_variant()  # a Dr.Jit that cannot run (old LLVM, no GPU) is one line before any work
     t1 = time.perf_counter()

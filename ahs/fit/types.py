@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ahs.sensor.camera import Intrinsics
+from ahs.imaging.camera import Intrinsics
 
 #: The fit methods (:func:`ahs.fit.run.run_fit`): ``correspondence``: the paper's fit;
 #: ``render``: render-and-compare from the automatic initialisation; ``both``: the

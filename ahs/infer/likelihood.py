@@ -91,7 +91,7 @@ class PointLikelihood:
     """
 
     def __init__(self, space: ShapeSpace, data: FitData, cfg: LikelihoodConfig = LikelihoodConfig()):
-        from ahs.fit.correspondence import closest_correspondences, project_to_surface
+        from ahs.model.closest import closest_correspondences, project_to_surface
 
         self.space, self.cfg = space, cfg
         model = space.model

@@ -106,7 +106,7 @@ def _inference_data(run: Any, diag: Any, flat: np.ndarray, lengths: np.ndarray, 
     ``flat`` (n, 7) are the summary's draws (:func:`ahs.infer.diagnostics.posterior_samples`,
     step-major: ``chain[burn_in::thin]`` flattened), ``lengths`` (n, B) and
     ``quantities`` (n, 6) their bone and derived lengths in mm."""
-    from ahs import __version__
+    from ahs.version import __version__
     from ahs.infer.diagnostics import Variable, to_inference_data
 
     shape = (len(flat) // run.walkers, run.walkers)  # (draws, walkers)

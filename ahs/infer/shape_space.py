@@ -16,13 +16,13 @@ fitted model at ``z = 0``.
 
 Why these: bone lengths are what a tracker calibrates and what the data constrain
 best (Taylor et al. 2014 report them), the groups follow the simulator's subject
-model (a per-digit factor plus per-bone scatter, :mod:`ahs.sensor.subjects`), and
+model (a per-digit factor plus per-bone scatter, :mod:`ahs.model.subjects`), and
 seven dimensions keep an ensemble sampler's autocorrelation time short.  Derived,
 measurable quantities (digit lengths, palm length in mm, :meth:`ShapeSpace.quantities`)
 are what the calibration study checks against the ground truth.
 
 Prior: independent Gaussians on the *absolute* group log-factors (the fit's group
-mean plus ``z``) from the subject distribution of :mod:`ahs.sensor.subjects`
+mean plus ``z``) from the subject distribution of :mod:`ahs.model.subjects`
 (Bodyspace 2006): the hand length's sd over its mean for ``scale`` (the heavier, male
 one, 10/189), ``sqrt(bone_digit_sd^2 + bone_sd^2 / 3)`` for a digit and
 ``bone_sd / 2`` for the palm.
@@ -37,7 +37,7 @@ import numpy as np
 from ahs.fit.types import FitParams
 from ahs.model import kinematics as kin
 from ahs.model.shape import digit_of_bone
-from ahs.sensor.subjects import SUBJECT_DISTRIBUTION
+from ahs.model.subjects import SUBJECT_DISTRIBUTION
 
 __all__ = ["NAMES", "QUANTITY_NAMES", "ShapeSpace", "group_matrix", "prior_sd"]
 

@@ -131,7 +131,7 @@ def manifest(folder: str | Path) -> list[str]:
 def write_marker(folder: str | Path, kind: str, files: Iterable[str] | None = None) -> None:
     """Write ``folder``'s marker (atomically), listing ``files`` (default: its
     :func:`manifest`)."""
-    from ahs import __version__
+    from ahs.version import __version__
     from ahs.io.atomic import write_json
 
     if kind not in KINDS:

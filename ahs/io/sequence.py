@@ -36,7 +36,7 @@ from PIL import Image
 
 from ahs.errors import InputError
 from ahs.io.atomic import atomic_dir, write_json
-from ahs.sensor.camera import HANDEDNESS, MAX_IMAGE_SIDE, Intrinsics
+from ahs.imaging.camera import HANDEDNESS, MAX_IMAGE_SIDE, Intrinsics
 
 INTRINSICS = "intrinsics.json"
 GT_DIR = "gt"

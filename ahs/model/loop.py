@@ -726,7 +726,10 @@ def walk_tangent(
 # --------------------------------------------------------------------------- #
 
 
-def _grid_triangles(n: int) -> IntArray:
+def grid_triangles(n: int) -> IntArray:
+    """(n^2, 3) the triangles of a patch's level-``n`` grid, as indices into
+    :func:`ahs.model.loop_tables.triangle_grid` (the order of a tessellation's triangles
+    within each face)."""
     idx = _tab.triangle_grid_index(n)
     tris = []
     for b in range(n):
@@ -793,7 +796,7 @@ def tessellate(patches: Patches, level: int) -> Tessellation:
     face_of = (first // g).astype(np.int64)
     uv_of = grid[first % g] / n
 
-    local = _grid_triangles(n)
+    local = grid_triangles(n)
     tris = gid[:, local].reshape(-1, 3)
     w = basis_matrix(patches, face_of, uv_of)
     wu = basis_matrix(patches, face_of, uv_of, "u")

@@ -14,7 +14,7 @@ This is exact whenever the closest triangle touches one of those ``k`` vertices,
 which holds for points near a fine, even tessellation (the closest point of a
 triangle whose corners are all farther than the point's ``k`` nearest vertices lies
 in its interior, far from every corner).  Callers refine on the limit surface
-anyway (:func:`ahs.fit.correspondence.project_to_surface`); the test suite checks
+anyway (:func:`ahs.model.closest.project_to_surface`); the test suite checks
 agreement with libigl on posed hands with noise and outliers.  The render energy uses it
 with ``k=1`` for the observed points its rendering misses
 (:class:`ahs.fit.render_energy.RenderProblem`).

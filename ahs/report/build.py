@@ -114,7 +114,7 @@ def _observed(seq_path: str) -> tuple[Any, np.ndarray]:
 def depth_comparisons(sec: Section, fit_dir: Path, doc: dict[str, Any], n: int = EXAMPLE_FRAMES) -> None:
     """Observed against rendered depth, and the residual map, for ``n`` frames."""
     from ahs.io.ply import read_ply
-    from ahs.sensor.render import DepthRenderer
+    from ahs.imaging.render import DepthRenderer
 
     seq_path = _sequence_of(fit_dir, doc)
     if seq_path is None:

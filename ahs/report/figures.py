@@ -268,7 +268,7 @@ def depth_comparison_figure(observed_mm: npt.ArrayLike, rendered_mm: npt.ArrayLi
     panel_h = max(1.6, panel_w * h / w)
     fig = _new_figure(3 * panel_w + 1.6, panel_h + 1.3)
     axes = fig.subplots(1, 3, sharex=True, sharey=True)
-    # Pixel (i, j) is centred at (j, i) (ahs.sensor.camera), also in a crop.
+    # Pixel (i, j) is centred at (j, i) (ahs.imaging.camera), also in a crop.
     kw = dict(origin="upper", interpolation="nearest", aspect="equal",
               extent=(c0 - 0.5, c0 + w - 0.5, r0 + h - 0.5, r0 - 0.5))
     im0 = axes[0].imshow(np.ma.masked_less_equal(obs, 0), cmap=depth_cmap, vmin=lo, vmax=hi, **kw)

@@ -153,7 +153,7 @@ def render_mesh_png(vertices: npt.ArrayLike, faces: npt.ArrayLike, width: int = 
     import mitsuba as mi
     from PIL import Image
 
-    from ahs.sensor.variant import ensure_variant
+    from ahs.imaging.variant import ensure_variant
 
     width, height, spp = int(width), int(height), int(spp)
     if width < 1 or height < 1 or spp < 1:

@@ -11,8 +11,8 @@ as it is (about 1.8k vertices, not remeshed, not subdivided) with a 7 cm forearm
 MakeHuman's own skinning weights (up to 6 bones per vertex, the forearm's included),
 its own joints and bone frames; it poses it with the linear blend skinning written
 here (plain numpy and :class:`scipy.spatial.transform.Rotation`) and renders the
-triangles directly.  Only the imaging layer (:mod:`ahs.sensor.render`,
-:mod:`ahs.sensor.noise`, :mod:`ahs.sensor.presets`, :mod:`ahs.sensor.camera`) and the
+triangles directly.  Only the imaging layer (:mod:`ahs.imaging.render`,
+:mod:`ahs.imaging.noise`, :mod:`ahs.imaging.presets`, :mod:`ahs.imaging.camera`) and the
 writers of :mod:`ahs.io` are shared with the rest of ahs; nothing of
 ``ahs.model``/``ahs.fit``/``ahs.infer`` is imported (a test checks this).
 
@@ -23,7 +23,7 @@ A global size ``g ~ U(0.85, 1.15)``; every bone's length an independent factor
 width factor ``w ~ U(0.85, 1.15)`` (the wrist's and the metacarpals' extent along the
 rest frame's x, across the hand); a thickness factor per digit ``t_f ~ U(0.85, 1.15)``
 (the phalanges' extent perpendicular to their bone).  These are deliberately wider
-than the template simulator's anthropometric prior (:mod:`ahs.sensor.subjects`) and are
+than the template simulator's anthropometric prior (:mod:`ahs.model.subjects`) and are
 applied by a shape model the fitter does not have: each bone ``b`` carries an affine map
 of the rest mesh, ``A_b(x) = h'_b + g M_b (x - h_b)`` with
 ``M_b = s_b u u^T + P_b S_b P_b`` (``u`` the unit bone axis, ``P_b = I - u u^T``,
@@ -102,18 +102,18 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from ahs import __version__
+from ahs.version import __version__
 from ahs.errors import InputError
 from ahs.io.sequence import GroundTruth, write_sequence
-from ahs.sensor.camera import Intrinsics
-from ahs.sensor.noise import add_noise, noise_preset
-from ahs.sensor.presets import (
+from ahs.imaging.camera import Intrinsics
+from ahs.imaging.noise import add_noise, noise_preset
+from ahs.imaging.presets import (
     forearm_mesh,
     load_preset,
     table_mesh,
     wall_mesh,
 )
-from ahs.sensor.render import DepthRenderer
+from ahs.imaging.render import DepthRenderer
 from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec, keyframe_stems
 
 __all__ = [
@@ -511,7 +511,7 @@ class ReferenceSpec:
         subject_seed: seed of the subject's shape.
         motion_seed: seed of the motion.
         frames: number of frames (1..1000).
-        sensor: sensor preset name (:func:`ahs.sensor.presets.preset_names`).
+        sensor: sensor preset name (:func:`ahs.imaging.presets.preset_names`).
         hand: "left" or "right".
         noise: noise preset name, "sensor" for the sensor's own model, or "none".
         background: "wall", "table" or "none".
@@ -520,7 +520,7 @@ class ReferenceSpec:
         frame_step: video frames (at 30 fps) between keyframes; stems are the video frame
             numbers (``000``, ``008``, ...).
         forearm: True: the MakeHuman forearm stub and, from its end, a frustum
-            (:func:`ahs.sensor.presets.forearm_mesh`) that leaves the image as a real
+            (:func:`ahs.imaging.presets.forearm_mesh`) that leaves the image as a real
             forearm does; False: the hand part alone (open at the wrist plane).
         image_scale: image size factor applied to the preset (focal lengths and principal
             point follow): 0.5 gives QVGA 320x240 from the 640x480 presets.

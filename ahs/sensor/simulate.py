@@ -1,6 +1,6 @@
 """Simulated depth sequences: a synthetic subject performing a calibration motion.
 
-``simulate_sequence`` draws a subject (:func:`ahs.sensor.subjects.sample_subject`),
+``simulate_sequence`` draws a subject (:func:`ahs.model.subjects.sample_subject`),
 poses its Loop limit surface along a calibration motion, renders it with the
 project's depth renderer (plus an optional wall or table and a forearm stub), applies
 the sensor's noise model and writes the sequence exactly as CONTRACT.md says, with
@@ -25,18 +25,18 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ahs import __version__
+from ahs.version import __version__
 from ahs.errors import InputError
 from ahs.io.ply import write_ply
 from ahs.io.sequence import GroundTruth, write_sequence
 from ahs.model import kinematics as kin
 from ahs.model.hand import load_hand
 from ahs.model.shape import apply_shape
-from ahs.sensor.noise import add_noise, noise_preset
-from ahs.sensor.presets import forearm_mesh, load_preset, table_mesh, wall_mesh
-from ahs.sensor.render import DepthRenderer
+from ahs.imaging.noise import add_noise, noise_preset
+from ahs.imaging.presets import forearm_mesh, load_preset, table_mesh, wall_mesh
+from ahs.imaging.render import DepthRenderer
 from ahs.sensor.spec_checks import BACKGROUNDS, check_sequence_spec, keyframe_stems  # noqa: F401 (BACKGROUNDS: re-exported)
-from ahs.sensor.subjects import calibration_motion, sample_subject
+from ahs.model.subjects import calibration_motion, sample_subject
 
 
 
@@ -48,7 +48,7 @@ class SimulationSpec:
         subject_seed: seed of the subject's shape.
         motion_seed: seed of the calibration motion.
         frames: number of frames.
-        sensor: sensor preset name (see :func:`ahs.sensor.presets.preset_names`).
+        sensor: sensor preset name (see :func:`ahs.imaging.presets.preset_names`).
         hand: "left" or "right".
         noise: noise preset name, "sensor" for the sensor's own model, or "none".
         background: "wall", "table" or "none".

@@ -10,9 +10,9 @@ from __future__ import annotations
 from typing import Any
 
 from ahs.errors import InputError
-from ahs.sensor.camera import HANDEDNESS
-from ahs.sensor.noise import NOISE_PRESETS
-from ahs.sensor.presets import preset_names
+from ahs.imaging.camera import HANDEDNESS
+from ahs.imaging.noise import NOISE_PRESETS
+from ahs.imaging.presets import preset_names
 
 #: What may be behind the hand.
 BACKGROUNDS = ("wall", "table", "none")

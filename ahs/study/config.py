@@ -453,3 +453,10 @@ def fit_settings(cfg: ExperimentConfig, variant: str | None, half: str | None = 
     if half is not None:
         out = _merge(out, {"data": {"frames": half}})
     return out
+
+
+def fit_name(cfg: ExperimentConfig, sid: str, variant: str | None, method: str, half: str | None = None) -> str:
+    """``<seq>[_<variant>][_<half>][_<method>]``: suffixes only where the study has several
+    (``half`` is "even" or "odd" in a ``split_half`` study)."""
+    return (sid + (f"_{variant}" if variant else "") + (f"_{half}" if half else "")
+            + (f"_{method}" if len(cfg.methods) > 1 else ""))

@@ -43,6 +43,7 @@ from ahs.io.atomic import write_json
 from ahs.io.outputs import check_output, claim, is_output
 from ahs.study.config import (
     ExperimentConfig,
+    fit_name,
     fit_settings,
     load_experiment,
     missing_sequence_folders,
@@ -326,13 +327,6 @@ def study_sequences(cfg: ExperimentConfig, root: Path, config_dir: Path) -> list
         out.append(SequenceSpec(sid, root / "sequences" / sid, cond["subject"], cond["hand"], cond["noise"],
                                 cond["frames"], cond["simulator"], cond["sensor"]))
     return out
-
-
-def fit_name(cfg: ExperimentConfig, sid: str, variant: str | None, method: str, half: str | None = None) -> str:
-    """``<seq>[_<variant>][_<half>][_<method>]``: suffixes only where the study has several
-    (``half`` is "even" or "odd" in a ``split_half`` study)."""
-    return (sid + (f"_{variant}" if variant else "") + (f"_{half}" if half else "")
-            + (f"_{method}" if len(cfg.methods) > 1 else ""))
 
 
 def study_tasks(cfg: ExperimentConfig, root: Path, config_dir: Path, force: bool = False) -> list[Task]:

@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from ahs import __version__
+from ahs.version import __version__
 from ahs.io.atomic import write_json
 from ahs.io.outputs import claim
-from ahs.study.config import ExperimentConfig, fit_settings
+from ahs.study.config import ExperimentConfig, fit_name, fit_settings
 
 #: The measures of a fit the comparison tables show: key -> (label, unit, where in result.json).
 MEASURES: dict[str, tuple[str, str, tuple[str, ...]]] = {
@@ -94,7 +94,6 @@ def finished_fits(cfg: ExperimentConfig, root: Path, seqs: list[Any],
     """(sequence, variant, method, fit name, result.json) of every finished fit, in task
     order; with ``halves``, (sequence, variant, half, method, fit name, result.json)
     (``half`` is None outside ``split_half`` studies)."""
-    from ahs.study.runner import fit_name
 
     for seq in seqs:
         for variant in sorted(cfg.variants) or [None]:
@@ -263,7 +262,6 @@ def split_half_rows(cfg: ExperimentConfig, root: Path, seqs: list[Any]) -> list[
     """Per sequence x variant x method of a ``split_half`` study whose two halves are
     both fitted: the sequence's conditions and :func:`half_agreement` of the even
     and the odd half's fits."""
-    from ahs.study.runner import fit_name
 
     rows = []
     for seq in seqs:

@@ -10,18 +10,13 @@ import numpy as np
 import pytest
 
 from ahs.fit import energy as en
-from ahs.fit.correspondence import (
-    CorrespondenceConfig,
-    CorrespondenceFitter,
-    Stage,
-    closest_correspondences,
-    project_to_surface,
-)
+from ahs.fit.correspondence import CorrespondenceConfig, CorrespondenceFitter, Stage
 from ahs.fit.types import FitData, FitOutcome, FitParams, FrameData
 from ahs.model import kinematics as kin
 from ahs.model import loop
+from ahs.model.closest import closest_correspondences, project_to_surface
 from ahs.model.hand import load_hand
-from ahs.sensor.camera import Intrinsics
+from ahs.imaging.camera import Intrinsics
 
 # --------------------------------------------------------------------------- #
 # Synthetic problems built from the model itself (no sequence, no fitter init): a true

@@ -136,7 +136,7 @@ def test_missing_handedness_defaults_to_left_with_a_warning(seq, tmp_path):
 
 def test_cropped_normals_equal_the_full_image_ones(seq, data):
     from ahs.fit.data import _normals_at
-    from ahs.sensor.camera import normals_from_depth, points_from_depth
+    from ahs.imaging.camera import normals_from_depth, points_from_depth
 
     s = read_sequence(seq)
     fr = data.frames[0]

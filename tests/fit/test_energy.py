@@ -317,7 +317,7 @@ def _silhouettes(F, H=120, W=160, pixels=((60, 80),)):
     towards the nearest of them, so the residuals are smooth for differences."""
     from types import SimpleNamespace
 
-    from ahs.sensor.camera import Intrinsics
+    from ahs.imaging.camera import Intrinsics
 
     masks = np.zeros((H, W), dtype=bool)
     for r, c in pixels:

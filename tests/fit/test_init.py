@@ -13,10 +13,10 @@ from ahs.fit.init import InitConfig, initialise, rigid_icp, rotation_angle
 from ahs.io.sequence import write_sequence
 from ahs.model import kinematics as kin
 from ahs.model.hand import load_hand
-from ahs.sensor.presets import load_preset
-from ahs.sensor.render import DepthRenderer
+from ahs.imaging.presets import load_preset
+from ahs.imaging.render import DepthRenderer
 from ahs.sensor.simulate import SimulationSpec, simulate_sequence
-from ahs.sensor.subjects import facing_camera_rotation
+from ahs.model.subjects import facing_camera_rotation
 
 CASES = [("left", 21, 1), ("left", 22, 2), ("right", 23, 3), ("right", 24, 4)]
 

@@ -11,7 +11,7 @@ from ahs.errors import InputError
 from ahs.fit import metrics as M
 from ahs.fit.types import FitData, FrameData
 from ahs.io.ply import write_ply
-from ahs.sensor.camera import Intrinsics, project
+from ahs.imaging.camera import Intrinsics, project
 
 
 def _sphere(radius: float, centre, level: int = 4):

@@ -13,8 +13,8 @@ from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem, padded_rows
 from ahs.fit.metrics import true_params
 from ahs.fit.types import FitParams
 from ahs.model.hand import load_hand
-from ahs.sensor.camera import ray_directions
-from ahs.sensor.render import DepthRenderer
+from ahs.imaging.camera import ray_directions
+from ahs.imaging.render import DepthRenderer
 from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
 

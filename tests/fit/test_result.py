@@ -16,9 +16,9 @@ from ahs.fit.types import FitData, FitOutcome, FitParams, FrameData
 from ahs.io.ply import read_ply
 from ahs.model import kinematics as kin
 from ahs.model.hand import load_hand
-from ahs.sensor.camera import Intrinsics, points_from_depth
-from ahs.sensor.render import DepthRenderer
-from ahs.sensor.subjects import facing_camera_rotation
+from ahs.imaging.camera import Intrinsics, points_from_depth
+from ahs.imaging.render import DepthRenderer
+from ahs.model.subjects import facing_camera_rotation
 
 INTR = Intrinsics(width=160, height=120, fx=120.0, fy=120.0, cx=79.5, cy=59.5, depth_unit_mm=1.0,
                   handedness=None)

@@ -64,7 +64,7 @@ def test_linearised_points_likelihood_matches_the_exact_residuals(case):
     lik = PointLikelihood(sp_, data, LikelihoodConfig())
     z = np.array([0.01, -0.02, 0.015, 0.01, -0.01, 0.02, 0.01])
     # Exact: re-pose at z with the same correspondences (rebuilt here from the basis).
-    from ahs.fit.correspondence import closest_correspondences, project_to_surface
+    from ahs.model.closest import closest_correspondences, project_to_surface
 
     exact = []
     for f in lik.frame_ids:

@@ -14,7 +14,7 @@ from PIL import Image
 from ahs.errors import InputError
 from ahs.io.ply import read_ply
 from ahs.io.sequence import GroundTruth, natural_sorted, read_sequence, write_sequence
-from ahs.sensor.camera import Intrinsics
+from ahs.imaging.camera import Intrinsics
 
 INTR = Intrinsics(40, 30, 35.0, 35.0, 20.0, 15.0, 0.125, handedness="right", sensor="test")
 REAL = Path(os.environ.get("AHS_REAL_DATA",

@@ -22,7 +22,7 @@ from PIL import Image
 
 from ahs.errors import InputError
 from ahs.io.sequence import parse_intrinsics, read_depth_png, read_intrinsics, read_sequence
-from ahs.sensor.camera import Intrinsics
+from ahs.imaging.camera import Intrinsics
 
 FUZZ = settings(max_examples=250, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])

@@ -20,7 +20,7 @@ from ahs.io.outputs import MARKER, read_marker
 from ahs.io.ply import read_ply
 from ahs.io.sequence import read_sequence
 from ahs.sensor import reference_sim as rs
-from ahs.sensor.presets import load_preset
+from ahs.imaging.presets import load_preset
 
 # Kinect v1 at half size: 320x240 with the principal point at the image centre, so a
 # mirrored hand is exactly the column-flipped image.
@@ -227,7 +227,7 @@ def test_module_does_not_use_the_fitters_model():
             names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
             names.add(node.module)
-    forbidden = ("ahs.model", "ahs.fit", "ahs.infer", "ahs.sensor.simulate", "ahs.sensor.subjects")
+    forbidden = ("ahs.model", "ahs.fit", "ahs.infer", "ahs.sensor.simulate")
     assert not [n for n in names if n.startswith(forbidden)], names
     code = ("import sys, ahs.sensor.reference_sim as r; r.load_reference_hand(); "
             "print([m for m in sys.modules if m.startswith(('ahs.model', 'ahs.fit', 'ahs.infer'))])")

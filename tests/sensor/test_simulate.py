@@ -14,10 +14,10 @@ from scipy import ndimage
 from ahs.io.ply import read_ply
 from ahs.io.sequence import read_sequence
 from ahs.model.hand import load_hand
-from ahs.sensor.camera import ray_directions
-from ahs.sensor.presets import load_preset, mitsuba_sensor_dict
+from ahs.imaging.camera import ray_directions
+from ahs.imaging.presets import load_preset, mitsuba_sensor_dict
 from ahs.sensor.simulate import SimulationSpec, simulate_sequence
-from ahs.sensor.subjects import calibration_motion, sample_subject, template_hand_length
+from ahs.model.subjects import calibration_motion, sample_subject, template_hand_length
 
 
 @pytest.fixture(scope="module")

@@ -147,7 +147,7 @@ def test_only_held_out_subjects_run_unless_the_training_split_is_asked_for():
 # -- data.frames -----------------------------------------------------------------------------
 def _tiny_sequence(path: Path, n: int, empty: tuple[int, ...] = ()) -> None:
     from ahs.io.sequence import write_sequence
-    from ahs.sensor.presets import load_preset
+    from ahs.imaging.presets import load_preset
 
     intr = dataclasses.replace(load_preset("sr300").intrinsics, width=16, height=12, cx=7.5, cy=5.5)
     depth = np.full((n, 12, 16), 0.5)

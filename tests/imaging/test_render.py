@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from ahs.sensor.camera import Intrinsics, backproject_depth, ray_directions
-from ahs.sensor.presets import ellipsoid_mesh, load_preset, plane_mesh, wall_mesh
-from ahs.sensor.render import DepthRenderer, render_depth
+from ahs.imaging.camera import Intrinsics, backproject_depth, ray_directions
+from ahs.imaging.presets import ellipsoid_mesh, load_preset, plane_mesh, wall_mesh
+from ahs.imaging.render import DepthRenderer, render_depth
 
 mi = pytest.importorskip("mitsuba")
 dr = pytest.importorskip("drjit")
@@ -286,13 +286,13 @@ def run_python(code: str, **env):
 
 def test_variant_choice():
     from ahs.errors import InputError
-    from ahs.sensor.variant import active_variant, ensure_variant
+    from ahs.imaging.variant import active_variant, ensure_variant
 
     v = ensure_variant()
     assert v == active_variant() == mi.variant() and ensure_variant(v) == v
     with pytest.raises(InputError, match="already active"):
         ensure_variant("cuda" if v.startswith("llvm") else "llvm")
-    code = ("from ahs.sensor.variant import ensure_variant\n"
+    code = ("from ahs.imaging.variant import ensure_variant\n"
             "from ahs.errors import InputError\n"
             "try:\n    print('OK', ensure_variant())\n"
             "except InputError as e:\n    print('ERR', e)\n")
@@ -352,7 +352,7 @@ def closed_and_outward(V, F):
 
 
 def test_forearm_and_background_meshes():
-    from ahs.sensor.presets import forearm_mesh, table_mesh
+    from ahs.imaging.presets import forearm_mesh, table_mesh
 
     wrist = np.array([0.05, 0.1, 0.6])
     V, F = forearm_mesh(wrist, [0.0, 1.0, 0.5], length_m=0.25)
@@ -382,7 +382,7 @@ def test_an_old_llvm_is_one_line_saying_how_to_fix_it(tmp_path):
     """Dr.Jit on LLVM < 16 aborts the process at the first min/max kernel; ahs stops
     before that with one line (here with the machine's own LLVM 15, where it has one)."""
     from ahs.errors import InputError
-    from ahs.sensor.variant import check_llvm
+    from ahs.imaging.variant import check_llvm
 
     check_llvm((19, 1, 7))
     check_llvm(())  # unknown: Dr.Jit decides

@@ -1,6 +1,6 @@
 """The project's one depth renderer: Mitsuba ray casting, differentiable in Dr.Jit.
 
-One ray per pixel centre of a pinhole camera (conventions in :mod:`ahs.sensor.camera`:
+One ray per pixel centre of a pinhole camera (conventions in :mod:`ahs.imaging.camera`:
 OpenCV camera frame, pixel ``(i, j)`` centred at ``(j, i)``), optionally
 only every k-th pixel (``stride``).  Output is z-depth in metres (0 where no hit), plus
 which mesh, which triangle and which barycentric point each ray hit.
@@ -39,8 +39,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from ahs.sensor.camera import Intrinsics, ray_directions
-from ahs.sensor.variant import ensure_variant
+from ahs.imaging.camera import Intrinsics, ray_directions
+from ahs.imaging.variant import ensure_variant
 
 
 @dataclass(frozen=True)
@@ -149,7 +149,7 @@ class DepthRenderer:
     Args:
         intrinsics: camera (full resolution).
         stride: render every ``stride``-th pixel (rows and columns).
-        variant: Mitsuba variant request, see :func:`ahs.sensor.variant.ensure_variant`.
+        variant: Mitsuba variant request, see :func:`ahs.imaging.variant.ensure_variant`.
     """
 
     _SCENE_MESH = "ahs_meshes"

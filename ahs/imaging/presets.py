@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from ahs.errors import InputError
 from ahs.resources import shipped_dir
-from ahs.sensor.camera import Intrinsics
+from ahs.imaging.camera import Intrinsics
 
 #: Preset name -> file in the scenes folder.
 PRESET_FILES = {
@@ -59,7 +59,7 @@ class SensorPreset:
         name: preset name (e.g. "kinect_v1").
         intrinsics: pinhole intrinsics, depth unit and sensor description.
         depth_min_m, depth_max_m: working range in metres (z-depth).
-        noise_model: name of the matching :mod:`ahs.sensor.noise` preset.
+        noise_model: name of the matching :mod:`ahs.imaging.noise` preset.
         path: the XML file.
     """
 
@@ -167,7 +167,7 @@ def mitsuba_sensor_dict(intr: Intrinsics, near_clip: float = 1e-3, far_clip: flo
     """
     if abs(intr.fx - intr.fy) > 1e-9 * intr.fx:
         raise ValueError(f"Mitsuba's perspective sensor needs fx == fy, got {intr.fx}, {intr.fy}")
-    from ahs.sensor.variant import ensure_variant
+    from ahs.imaging.variant import ensure_variant
 
     ensure_variant()
     import mitsuba as mi

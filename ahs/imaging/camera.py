@@ -10,7 +10,7 @@ Conventions (used by every module of the project, the renderer included):
   SR305 sequence are used as they are.  A point ``(x, y, z)`` projects to
   ``u = fx x / z + cx``, ``v = fy y / z + cy``.  Mitsuba's film puts pixel centres at
   ``j + 0.5``: its principal point is ``cx + 0.5`` (see
-  :func:`ahs.sensor.presets.mitsuba_sensor_dict`).
+  :func:`ahs.imaging.presets.mitsuba_sensor_dict`).
 * Depth images hold z-depth (distance along the optical axis, not along the ray) in
   metres; 0 means "no measurement".
 
@@ -159,12 +159,15 @@ def ray_directions(intr: Intrinsics, stride: int = 1) -> np.ndarray:
     return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], axis=-1)
 
 
-def project(points: npt.ArrayLike, intr: Intrinsics) -> np.ndarray:
+def project(points: npt.ArrayLike, intr: Intrinsics, min_z: float | None = None) -> np.ndarray:
     """Project camera-frame points to continuous pixel coordinates.
 
     Args:
         points: (..., 3) metres, camera frame; z must be > 0 for a meaningful result
             (points with z <= 0 give NaN).
+        intr: the camera (anything with ``fx, fy, cx, cy``).
+        min_z: if given, z is clamped to at least this (metres) instead: a finite
+            result everywhere, for energies that must stay evaluable.
     Returns:
         (..., 2) float64 ``(u, v)``; the pixel containing it is ``(floor(v), floor(u))``.
     """
@@ -173,10 +176,23 @@ def project(points: npt.ArrayLike, intr: Intrinsics) -> np.ndarray:
         raise ValueError(f"points must have shape (..., 3), got {p.shape}")
     z = p[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        zs = np.where(z > 0, z, np.nan)
+        zs = np.where(z > 0, z, np.nan) if min_z is None else np.maximum(z, min_z)
         u = intr.fx * p[..., 0] / zs + intr.cx
         v = intr.fy * p[..., 1] / zs + intr.cy
     return np.stack([u, v], axis=-1)
+
+
+def project_jacobian(points: npt.ArrayLike, intr: Intrinsics) -> np.ndarray:
+    """(N, 2, 3) derivative of :func:`project`'s ``(u, v)`` (pixels) with respect to the
+    camera-frame point (metres) at points (N, 3) with z > 0."""
+    p = np.asarray(points, dtype=np.float64)
+    z = p[:, 2]
+    J = np.zeros((len(p), 2, 3))
+    J[:, 0, 0] = intr.fx / z
+    J[:, 0, 2] = -intr.fx * p[:, 0] / (z * z)
+    J[:, 1, 1] = intr.fy / z
+    J[:, 1, 2] = -intr.fy * p[:, 1] / (z * z)
+    return J
 
 
 def unproject(uv: npt.ArrayLike, z: npt.ArrayLike, intr: Intrinsics) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Depth sensor noise models, deterministic for a seed.
 
-A :class:`NoiseModel` turns a noiseless z-depth image (from :mod:`ahs.sensor.render`)
+A :class:`NoiseModel` turns a noiseless z-depth image (from :mod:`ahs.imaging.render`)
 into a plausible sensor frame.  Steps, in this order (each one optional):
 
 1. **Lateral noise / edge jitter**: every pixel takes its depth from a pixel displaced
@@ -29,7 +29,7 @@ into a plausible sensor frame.  Steps, in this order (each one optional):
    depth unit of the intrinsics (what the 16-bit PNG stores).
 
 Incidence angles come from the renderer's exact normals when given, else from normals
-estimated on the depth image (:func:`ahs.sensor.camera.normals_from_depth`).
+estimated on the depth image (:func:`ahs.imaging.camera.normals_from_depth`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from ahs.sensor.camera import Intrinsics, incidence_angle, normals_from_depth
+from ahs.imaging.camera import Intrinsics, incidence_angle, normals_from_depth
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ahs.sensor.camera import (
+from ahs.imaging.camera import (
     Intrinsics,
     backproject_depth,
     incidence_angle,
@@ -18,6 +18,7 @@ from ahs.sensor.camera import (
     pixel_centers,
     points_from_depth,
     project,
+    project_jacobian,
     ray_directions,
     unproject,
 )
@@ -142,3 +143,19 @@ def test_points_and_pixel_area():
     # The pixel areas of a fronto-parallel plane add up to the visible rectangle.
     a = pixel_area_m2(np.full((48, 64), 2.0), INTR)
     np.testing.assert_allclose(a.sum(), (64 * 2.0 / INTR.fx) * (48 * 2.0 / INTR.fy), rtol=1e-12)
+
+
+def test_project_jacobian_matches_central_differences_and_min_z_clamps():
+    rng = np.random.default_rng(5)
+    P = np.column_stack([rng.uniform(-0.2, 0.2, (20, 2)), rng.uniform(0.3, 1.2, 20)])
+    J = project_jacobian(P, INTR)
+    eps = 1e-7
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = eps
+        fd = (project(P + d, INTR) - project(P - d, INTR)) / (2 * eps)
+        assert np.allclose(J[:, :, a], fd, rtol=1e-6, atol=1e-6), a
+    behind = np.array([[0.1, -0.1, -0.5], [0.1, -0.1, 0.0]])
+    assert np.all(np.isnan(project(behind, INTR)))
+    clamped = project(behind, INTR, min_z=1e-3)
+    assert np.allclose(clamped, project(behind * [1, 1, 0] + [0, 0, 1e-3], INTR))

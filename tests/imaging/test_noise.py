@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from ahs.sensor.camera import Intrinsics, ray_directions
-from ahs.sensor.noise import NOISE_PRESETS, NoiseModel, add_noise, noise_preset, quantise_depth
+from ahs.imaging.camera import Intrinsics, ray_directions
+from ahs.imaging.noise import NOISE_PRESETS, NoiseModel, add_noise, noise_preset, quantise_depth
 
 INTR = Intrinsics(320, 240, 260.0, 260.0, 160.0, 120.0, 1.0)
 FINE = replace(INTR, depth_unit_mm=0.125)
