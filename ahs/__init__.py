@@ -7,14 +7,14 @@ with a posterior over the shape.
 
 The Python API (:mod:`ahs.api`) is importable from here: :func:`fit_sequence`,
 :func:`fit_depth` (arrays in), :func:`read_fit`, :func:`read_sequence`,
-:func:`sample_posterior`, :func:`simulate_sequence`, :func:`load_hand`.  They load on
-first use, so ``import ahs`` stays light.
+:func:`sample_posterior`, :func:`simulate_sequence`, :func:`run_and_report` (``ahs
+run``), :func:`load_hand`.  They load on first use, so ``import ahs`` stays light.
 """
 
 from ahs.version import __version__
 
 __all__ = ["__version__", "fit_sequence", "fit_depth", "read_fit", "read_sequence", "sample_posterior",
-           "simulate_sequence", "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]
+           "simulate_sequence", "run_and_report", "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]
 
 
 def __getattr__(name: str):

@@ -38,7 +38,7 @@ from ahs.model.hand import HandModel, load_hand
 from ahs.imaging.camera import Intrinsics
 
 __all__ = ["fit_sequence", "fit_depth", "read_fit", "read_sequence", "sample_posterior", "simulate_sequence",
-           "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]
+           "run_and_report", "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]
 
 
 def fit_sequence(seq: str | Path, out: str | Path, method: str = "both", config: str | Path | None = None,
@@ -181,3 +181,33 @@ def sample_posterior(fit: str | Path, config: str | Path | None = None, override
             sets.append(f"{key}={v!r}" if isinstance(v, str) else f"{key}={v}")
     cfg = load_config(PosteriorConfig, config, sets)
     return run_posterior(fit, cfg, quiet=quiet, seq_path=seq, force=force)
+
+
+def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = (), report: bool | None = None,
+                   **kwargs: Any) -> dict[str, Any]:
+    """``ahs run``: run (or resume) the experiment, then build its report
+    (:func:`ahs.report.build.build_report`) into
+    ``outputs/<name>/report/`` unless ``report`` (default: the config's ``report``) is
+    false.  Keyword arguments go to :func:`ahs.study.runner.run_experiment`; the
+    returned summary gets ``"report"``, the HTML's path, when one was built."""
+    from ahs import progress
+    from ahs.io.outputs import check_output
+    from ahs.report.build import build_report
+    from ahs.study.config import load_experiment
+    from ahs.study.runner import run_experiment, study_root
+
+    if report is not False:
+        # Before any work: a report folder in the way that ahs did not write stops the run.
+        cfg = load_experiment(path, overrides, smoke=kwargs.get("smoke", False))
+        if report or cfg.report:
+            root = study_root(cfg, kwargs.get("outputs", "outputs"), kwargs.get("smoke", False))
+            check_output(root / "report", "report", force=True, option="the study's report folder")
+    summary = run_experiment(path, overrides, **kwargs)
+    if summary.pop("report_wanted") if report is None else report:
+        root = Path(summary["root"])
+        # The study's own report folder, rebuilt on every run of its tree.
+        index = build_report([root], root / "report", force=True)
+        progress.say(f"ahs run: {root.name}: report in {index}")
+        summary = {**summary, "report": str(index)}
+    summary.pop("report_wanted", None)
+    return summary

@@ -333,7 +333,7 @@ def _fit(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ahs.report.build import run_and_report
+    from ahs.api import run_and_report
 
     if not args.config.is_file():
         raise InputError("no such experiment file", args.config)

@@ -178,49 +178,41 @@ def run_fit(
         init, info = initialise(model, data, cfg.init, return_info=True)
     t2 = time.perf_counter()
     _stage(f"initialised (scale {init.kappa[0]:.3f}) in {t2 - t1:.1f} s", quiet)
-    cb, close_display = progress.lm_display("ahs fit", quiet)
     stages: dict[str, Any] = {}
     stage_params: dict[str, Any] = {}
     timings: dict[str, float] = {"prepare_s": t1 - t0, "init_s": t2 - t1}
     params, outcome = init, first
     start_fit_s = float(first.timings.get("fit_s", 0.0)) if first is not None else 0.0
-    if record is not None and method == "both":
-        stages["correspondence"] = record
-    elif method in ("correspondence", "both"):
-        _stage("correspondence fit (lifted LM)", quiet)
+    plan = METHOD_STAGES[method]
+    for i, name in enumerate(plan):
+        if i == 0 and record is not None and len(plan) > 1:
+            stages[name] = record  # ``start`` is this stage, fitted before
+            continue
+        before = plan[i - 1] if i > 0 else None
+        if before is not None and before not in stages:  # the stage before, fitted here, gets its record
+            t_m = time.perf_counter()
+            stages[before] = _stage_record(outcome, compute_metrics(model, params, data, truth=False))
+            stage_params[before] = params
+            timings[f"{before}_metrics_s"] = time.perf_counter() - t_m
+            _stage("{}: E_d2m {E_d2m_mm:.2f} mm, E_m2d {E_m2d_px:.2f} px".format(
+                before, **stages[before]["metrics"]), quiet)
+        fitter = _fitter(name, cfg, quiet)
+        cb, close_display = progress.lm_display("ahs fit", quiet)
+        fitter.callback = cb
         try:
-            outcome = CorrespondenceFitter(cfg.correspondence, callback=cb).fit(model, data, params)
+            got = fitter.fit(model, data, params)
         finally:
             close_display()
+        # A refinement keeps what it refined (a stage before, or ``start``); a
+        # correspondence fit from ``start`` replaces it.
+        outcome = _merge(outcome, got) if outcome is not None and name == "render" else got
         params = outcome.params
-    if method == "both" and "correspondence" not in stages:
-        t_m = time.perf_counter()
-        stages["correspondence"] = _stage_record(outcome, compute_metrics(model, params, data, truth=False))
-        stage_params = {"correspondence": params}
-        timings["correspondence_metrics_s"] = time.perf_counter() - t_m
-        _stage("correspondence: E_d2m {E_d2m_mm:.2f} mm, E_m2d {E_m2d_px:.2f} px".format(
-            **stages["correspondence"]["metrics"]), quiet)
-    if method in ("render", "both"):
-        _stage(f"render-and-compare refinement ({cfg.render.energy.stride}x stride, level "
-               f"{cfg.render.energy.level} surface)", quiet)
-        first = outcome
-        try:
-            outcome = RenderFitter(cfg.render, callback=cb).fit(model, data, params)
-        finally:
-            close_display()
-        if first is not None:
-            outcome = dataclasses.replace(
-                outcome, history=first.history + outcome.history,
-                timings={**first.timings, **outcome.timings},
-                extra={**first.extra, **outcome.extra},
-                energies={**{f"correspondence.{k}": v for k, v in first.energies.items()},
-                          **outcome.energies})
     assert outcome is not None
     t3 = time.perf_counter()
     _stage(f"fitted in {t3 - t2:.1f} s, energy {outcome.energies.get('total', float('nan')):.4g}", quiet)
     metrics = compute_metrics(model, outcome.params, data, truth=False)
     if stages:
-        stages["render"] = _stage_record(outcome, metrics)
+        stages[plan[-1]] = _stage_record(outcome, metrics)
         metrics = {**metrics, "stages": stages}
     t4 = time.perf_counter()
     timings = {**outcome.timings, **timings, "fit_s": t3 - t2 + start_fit_s, "metrics_s": t4 - t3}
@@ -237,6 +229,31 @@ def run_fit(
         update_result(out, changes, reasons)
         metrics = {**metrics, "gt": changes[("metrics", "gt")]}
     return metrics
+
+
+#: The fitters each method runs, in order; each later one starts from the one before.
+METHOD_STAGES: dict[str, tuple[str, ...]] = {
+    "correspondence": ("correspondence",), "render": ("render",), "both": ("correspondence", "render")}
+
+
+def _fitter(name: str, cfg: "FitConfig", quiet: bool) -> Any:
+    """The fitter of one stage of :data:`METHOD_STAGES`, announced on stderr."""
+    if name == "correspondence":
+        _stage("correspondence fit (lifted LM)", quiet)
+        return CorrespondenceFitter(cfg.correspondence)
+    _stage(f"render-and-compare refinement ({cfg.render.energy.stride}x stride, level "
+           f"{cfg.render.energy.level} surface)", quiet)
+    return RenderFitter(cfg.render)
+
+
+def _merge(first: Any, second: Any) -> Any:
+    """One outcome of two fitted in turn: the second's parameters, both histories and
+    timings, the first's energies prefixed with its method."""
+    return dataclasses.replace(
+        second, history=first.history + second.history,
+        timings={**first.timings, **second.timings},
+        extra={**first.extra, **second.extra},
+        energies={**{f"{first.method}.{k}": v for k, v in first.energies.items()}, **second.energies})
 
 
 def _evaluate(model: Any, data: Any, seq_path: Path, params: Any, stage_params: dict[str, Any],

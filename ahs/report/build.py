@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 
-from ahs import progress
 from ahs.errors import InputError
 from ahs.report import figures as fg
 from ahs.report.html import Report, Section
@@ -715,31 +714,3 @@ def build_report(inputs: list[str | Path] | tuple[str | Path, ...], out: str | P
 
             print_pdf(tmp / "index.html", tmp / "report.pdf")
     return out / "index.html"
-
-
-def run_and_report(path: str | Path, overrides: list[str] | tuple[str, ...] = (), report: bool | None = None,
-                   **kwargs: Any) -> dict[str, Any]:
-    """``ahs run``: run (or resume) the experiment, then build its report into
-    ``outputs/<name>/report/`` unless ``report`` (default: the config's ``report``) is
-    false.  Keyword arguments go to :func:`ahs.study.runner.run_experiment`; the
-    returned summary gets ``"report"``, the HTML's path, when one was built."""
-
-    from ahs.io.outputs import check_output
-    from ahs.study.config import load_experiment
-    from ahs.study.runner import run_experiment, study_root
-
-    if report is not False:
-        # Before any work: a report folder in the way that ahs did not write stops the run.
-        cfg = load_experiment(path, overrides, smoke=kwargs.get("smoke", False))
-        if report or cfg.report:
-            root = study_root(cfg, kwargs.get("outputs", "outputs"), kwargs.get("smoke", False))
-            check_output(root / "report", "report", force=True, option="the study's report folder")
-    summary = run_experiment(path, overrides, **kwargs)
-    if summary.pop("report_wanted") if report is None else report:
-        root = Path(summary["root"])
-        # The study's own report folder, rebuilt on every run of its tree.
-        index = build_report([root], root / "report", force=True)
-        progress.say(f"ahs run: {root.name}: report in {index}")
-        summary = {**summary, "report": str(index)}
-    summary.pop("report_wanted", None)
-    return summary

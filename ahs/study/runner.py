@@ -444,7 +444,7 @@ def run_experiment(path: str | Path, overrides: list[str] | tuple[str, ...] = ()
     there) is skipped: one line says why, nothing is written, and the returned summary
     has no runs and a ``"skipped"`` reason.
 
-    The report is built downstream, by :func:`ahs.report.build.run_and_report`.
+    The report is built downstream, by :func:`ahs.api.run_and_report`.
     """
     cfg = load_experiment(path, overrides, smoke=smoke)
     if Path(outputs).exists() and not Path(outputs).is_dir():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ahs.study.config import load_experiment
-from ahs.report.build import run_and_report
+from ahs.api import run_and_report
 from ahs.study.runner import run_experiment, study_tasks
 
 REPO = Path(__file__).resolve().parents[2]
