@@ -220,3 +220,30 @@ def test_the_fit_report_shows_the_hand_in_3d_coloured_by_its_posterior_sd(output
     colours = np.frombuffer(base64.b64decode(d["colours"]), np.uint8).reshape(-1, 3)
     assert len(np.unique(colours, axis=0)) > 10  # coloured by the sd, not one colour
     assert "posterior standard deviation" in html
+
+
+def test_the_report_draws_the_masks_the_fit_saw_without_segmenting_again(outputs, tmp_path, monkeypatch):
+    """A fit keeps its hand masks (masks/<stem>.png), and the report shows those: the
+    sequence is not segmented again (which, strict, could fail on a frame the fit had
+    skipped); a fit without them still gets its report from a fresh segmentation."""
+    import shutil
+
+    import ahs.segment
+    from ahs.report import build
+
+    fit, _ = outputs
+    stems = json.loads((fit / "result.json").read_text())["stems"]
+    assert sorted(p.stem for p in (fit / "masks").glob("*.png")) == sorted(stems)
+
+    def refuse(*a, **k):
+        raise AssertionError("the report segmented the sequence again")
+
+    monkeypatch.setattr(ahs.segment, "segment_sequence", refuse)
+    build._segmented.cache_clear()
+    assert main(["report", str(fit), "--out", str(tmp_path / "rep"), "-q"]) == 0
+    old = tmp_path / "old_fit"
+    shutil.copytree(fit, old)
+    shutil.rmtree(old / "posterior", ignore_errors=True)
+    shutil.rmtree(old / "masks")
+    with pytest.raises(AssertionError, match="segmented the sequence again"):
+        build.build_report([old], tmp_path / "rep2")

@@ -384,7 +384,8 @@ def write_fit(
         "history": outcome.history,
         "extra": outcome.extra,
         "files": {"rest": "rest.ply", "control": "control.ply", "joints": "joints.json", "model": "model.glb",
-                  "frames": {s: f"frames/{s}.ply" for s in data.stems}},
+                  "frames": {s: f"frames/{s}.ply" for s in data.stems},
+                  "masks": {s: f"masks/{s}.png" for s in data.stems}},
     }
     nulls: dict[str, str] = {}
     doc = strict_json(doc, nulls)
@@ -399,6 +400,11 @@ def write_fit(
         write_ply(tmp / "rest.ply", rest_V, tess.triangles, comment="rest pose")
         for stem, (V, F) in zip(data.stems, surfaces):
             write_ply(tmp / "frames" / f"{stem}.ply", V, F)
+        # The hand masks the fit saw, so that what is drawn from the fit (ahs report)
+        # shows its data without segmenting the sequence again.
+        (tmp / "masks").mkdir()
+        for fr in data.frames:
+            write_mask(tmp / "masks" / f"{fr.stem}.png", fr.mask)
         (tmp / "joints.json").write_text(joints_text + "\n", encoding="utf-8")
         write_rig(tmp / "model.glb", hand_rig(model, p.core, p.kappa, p.theta, data.stems, level),
                   generator=f"ahs {__version__}")
@@ -407,6 +413,29 @@ def write_fit(
 
 
 # -- reading ------------------------------------------------------------------------------------
+def write_mask(path: Path, mask: np.ndarray) -> None:
+    """A hand mask (H, W) bool as an 8-bit PNG, 255 = hand (as ``ahs segment`` writes them)."""
+    from PIL import Image
+
+    Image.fromarray(np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)).save(path, format="PNG")
+
+
+def read_masks(fit_dir: str | Path, stems: Any) -> dict[str, np.ndarray] | None:
+    """The hand masks a fit was fitted to, ``{stem: (H, W) bool}``, from its
+    ``masks/<stem>.png``; None when the fit has none for some of ``stems`` (fits of
+    earlier versions)."""
+    from PIL import Image
+
+    out = {}
+    for stem in stems:
+        f = Path(fit_dir) / "masks" / f"{stem}.png"
+        if not f.is_file():
+            return None
+        with Image.open(f) as im:
+            out[stem] = np.asarray(im.convert("L")) >= 128
+    return out
+
+
 def sequence_path(fit_dir: str | Path, recorded: Any) -> Path | None:
     """The sequence folder recorded in a fit's result.json (``"sequence"``), or None.
 

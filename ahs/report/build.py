@@ -101,13 +101,33 @@ def _sequence_of(fit_dir: Path, doc: dict[str, Any]) -> Path | None:
 
 
 @functools.lru_cache(maxsize=4)
-def _observed(seq_path: str) -> tuple[Any, np.ndarray]:
-    """A sequence and its hand masks, read and segmented once for all its fits' figures."""
+def _sequence(seq_path: str) -> Any:
+    """A sequence, read once for all its fits' figures."""
     from ahs.io.sequence import read_sequence
+
+    return read_sequence(seq_path)
+
+
+@functools.lru_cache(maxsize=4)
+def _segmented(seq_path: str) -> np.ndarray:
+    """The hand masks of a sequence, segmented once (fits without ``masks/``)."""
     from ahs.segment import segment_sequence
 
-    seq = read_sequence(seq_path)
-    return seq, segment_sequence(seq)
+    return segment_sequence(_sequence(seq_path))
+
+
+def _observed(fit_dir: Path, seq_path: Path, stems: list[str]) -> tuple[Any, dict[str, np.ndarray]]:
+    """The sequence and the hand masks of ``stems``: those the fit saw (its ``masks/``),
+    or, for fits written before they were kept, the sequence segmented again."""
+    from ahs.fit.result import read_masks
+
+    key = str(seq_path.resolve())
+    seq = _sequence(key)
+    masks = read_masks(fit_dir, stems)
+    if masks is None:
+        seg = _segmented(key)
+        masks = {s: seg[seq.stems.index(s)] for s in stems}
+    return seq, masks
 
 
 def depth_comparisons(sec: Section, fit_dir: Path, doc: dict[str, Any], n: int = EXAMPLE_FRAMES) -> None:
@@ -119,14 +139,14 @@ def depth_comparisons(sec: Section, fit_dir: Path, doc: dict[str, Any], n: int =
     if seq_path is None:
         sec.paragraph(f"The fitted sequence {doc.get('sequence')} is not there; no depth comparison.")
         return
-    seq, masks = _observed(str(seq_path.resolve()))
     stems = list(doc.get("stems", []))
     pick = sorted({stems[int(round(k))] for k in np.linspace(0, len(stems) - 1, min(n, len(stems)))},
                   key=stems.index) if stems else []
+    seq, masks = _observed(fit_dir, seq_path, pick)
     rows = []
     for stem in pick:
         i = seq.stems.index(stem)
-        obs = seq.depth(i) * 1000.0 * masks[i]
+        obs = seq.depth(i) * 1000.0 * masks[stem]
         mesh = read_ply(fit_dir / "frames" / f"{stem}.ply")
         r = DepthRenderer(seq.intrinsics)
         r.add_mesh("hand", mesh.vertices, mesh.faces)

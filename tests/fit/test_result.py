@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ahs.errors import InputError
-from ahs.fit.result import (FORMAT, compute_metrics, posed_surfaces, read_fit, software_versions,
+from ahs.fit.result import (FORMAT, compute_metrics, posed_surfaces, read_fit, read_masks, software_versions,
                             strict_json, write_fit)
 from ahs.fit.metrics import true_params
 from ahs.fit.types import FitData, FitOutcome, FitParams, FrameData
@@ -84,6 +84,12 @@ def test_round_trip(tmp_path, fit_case):
     moved = posed_surfaces(model, FitParams(p.core, p.kappa, p.theta, np.zeros_like(p.instance)), 2)
     assert not np.allclose(moved[1][0], res.frames["f1"][0])
     assert (tmp_path / "fit" / "frames" / "f0.ply").is_file()
+    # The masks the fit saw come back exactly; a fit without them reads as None.
+    masks = read_masks(out, res.stems)
+    assert set(masks) == {"f0", "f1"}
+    for fr in data.frames:
+        assert masks[fr.stem].dtype == bool and np.array_equal(masks[fr.stem], fr.mask) and fr.mask.any()
+    assert read_masks(out, ["f0", "f9"]) is None
     assert read_ply(tmp_path / "fit" / "rest.ply").vertices.shape == V.shape
     # The perfect fit has (almost) zero metrics; they were computed because none were given.
     m = res.metrics
