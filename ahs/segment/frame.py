@@ -1,4 +1,4 @@
-"""Hand segmentation of depth frames where the body and background are in view.
+"""Hand segmentation of one depth frame where the body and background are in view.
 
 Per frame (:func:`segment_frame`):
 
@@ -64,113 +64,21 @@ are for illustration, JSON has none)::
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
 
 import numpy as np
 import numpy.typing as npt
-from PIL import Image
 from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.spatial import ConvexHull, QhullError
 from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import ConvexHull, QhullError
 
 from ahs.errors import InputError
-from ahs.io.sequence import Sequence
 from ahs.imaging.camera import Intrinsics, pixel_area_m2
+from ahs.segment.params import RegionInfo, SegmentParams
 
-SIDECAR = "segment.json"
-
-
-@dataclass(frozen=True)
-class SegmentParams:
-    """Parameters of :func:`segment_frame` (metres unless stated).
-
-    Attributes:
-        depth_range_m: (min, max) depths considered, or None for all.
-        box: (x0, y0, x1, y1) pixel box considered (columns x, rows y, half-open), or None.
-        jump_m: neighbour depth difference that separates surfaces.
-        band_m: depth band behind the nearest point of a component.
-        min_area_m2, max_area_m2: plausible visible hand surface (20-400 cm^2).
-        max_length_m: plausible hand length along its principal axis.
-        max_width_m: plausible hand width across it (spread fingers: ~20 cm).
-        cut_wrist: cut a forearm off (step 6).
-        max_hand_length_m: a silhouette reaching farther from the arm's root includes a
-            forearm; a shorter one is cut only at a clear neck.
-        wrist_search_m: distances from the fingertip end searched for the wrist.
-        bin_m: bin size of the width profile.
-        remove_planes: set large planar surfaces (walls, tables, floors) aside first.
-        plane_min_area_m2: a plane must cover this much surface to be set aside.
-        plane_tol_m: distance of a plane's points from it, up to 1 m depth (beyond:
-            times the depth in metres squared, for the sensor's noise).
-        link_m: depth gap across which pieces beside the hand (fingers in front of the
-            palm, parts cut off by dropouts) still join it.
-        wrist_offset_m: the cut lies this far proximal (towards the elbow) of where the
-            palm starts to widen (step 6).
-    """
-
-    depth_range_m: tuple[float, float] | None = None
-    box: tuple[int, int, int, int] | None = None
-    jump_m: float = 0.02
-    band_m: float = 0.15
-    min_area_m2: float = 0.002
-    max_area_m2: float = 0.04
-    max_length_m: float = 0.30
-    max_width_m: float = 0.25
-    cut_wrist: bool = True
-    max_hand_length_m: float = 0.21
-    wrist_search_m: tuple[float, float] = (0.10, 0.23)
-    bin_m: float = 0.005
-    remove_planes: bool = True
-    plane_min_area_m2: float = 0.1
-    plane_tol_m: float = 0.01
-    link_m: float = 0.08
-    wrist_offset_m: float = 0.015
-
-    def __post_init__(self) -> None:
-        if self.depth_range_m is not None:
-            lo, hi = self.depth_range_m
-            if not 0 <= lo < hi:
-                raise ValueError(f"depth_range_m must be [min, max] with 0 <= min < max, "
-                                 f"got {list(self.depth_range_m)}")
-        if self.box is not None:
-            x0, y0, x1, y1 = self.box
-            if not (0 <= x0 < x1 and 0 <= y0 < y1):
-                raise ValueError(f"box must be [x0, y0, x1, y1] with x0 < x1, y0 < y1, "
-                                 f"got {list(self.box)}")
-        for name in ("jump_m", "band_m", "min_area_m2", "max_area_m2", "max_length_m",
-                     "max_width_m", "max_hand_length_m", "bin_m", "plane_min_area_m2",
-                     "plane_tol_m", "link_m"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0")
-        if not 0 <= self.wrist_offset_m < 0.05:
-            raise ValueError("wrist_offset_m must be in [0, 0.05)")
-        if self.min_area_m2 >= self.max_area_m2:
-            raise ValueError("min_area_m2 must be < max_area_m2")
-        a, b = self.wrist_search_m
-        if not 0 < a < b:
-            raise ValueError("wrist_search_m must be (a, b) with 0 < a < b")
-
-
-@dataclass(frozen=True)
-class RegionInfo:
-    """What :func:`segment_frame` found (for reports and tests).
-
-    Attributes:
-        area_m2: visible surface of the mask.
-        length_m: extent along the principal axis.
-        n_pixels: pixels in the mask.
-        wrist_cut: whether a forearm was cut off.
-        z_near_m: robust nearest depth of the chosen component.
-    """
-
-    area_m2: float
-    length_m: float
-    n_pixels: int
-    wrist_cut: bool
-    z_near_m: float
+__all__ = ["segment_frame"]
 
 
 def segment_frame(depth: npt.ArrayLike, intr: Intrinsics, params: SegmentParams | None = None,
@@ -270,176 +178,6 @@ def segment_frame(depth: npt.ArrayLike, intr: Intrinsics, params: SegmentParams 
             return mask, RegionInfo(float(area[mask].sum()), length, int(mask.sum()), cut, zk)
     reasons = "; ".join(tried[:3]) or "no surface of hand size"
     raise InputError(f"no hand found ({reasons})", name)
-
-
-def load_overrides(seq_path: str | Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """Read ``SEQ/segment.json`` if present: (global overrides, per-stem overrides).
-
-    Raises:
-        InputError: not JSON, unknown keys, or invalid values (naming the file).
-    """
-    path = Path(seq_path) / SIDECAR
-    if not path.exists():
-        return {}, {}
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not valid JSON ({exc})", path) from None
-    if not isinstance(d, dict):
-        raise InputError("expected a JSON object", path)
-    frames = d.pop("frames", {})
-    if not isinstance(frames, dict) or not all(isinstance(v, dict) for v in frames.values()):
-        raise InputError("'frames' must map frame stems to objects", path)
-    _check_override_keys(d, path)
-    for stem, o in frames.items():
-        _check_override_keys(o, path, stem)
-    return d, frames
-
-
-_BOOL_KEYS = ("cut_wrist", "remove_planes")
-
-
-def params_for(base: SegmentParams, overrides: dict[str, Any], path: str | Path) -> SegmentParams:
-    """``base`` with sidecar ``overrides`` applied (InputError naming ``path`` if invalid)."""
-    kw = {}
-    for k, v in overrides.items():
-        if k in ("depth_range_m", "wrist_search_m"):
-            v = _num_list(v, 2, k, path)
-        elif k == "box":
-            v = tuple(int(x) for x in _num_list(v, 4, k, path))
-        elif k in _BOOL_KEYS:
-            if not isinstance(v, bool):
-                raise InputError(f"{k} must be true or false", path)
-        else:
-            v = _num_list([v], 1, k, path)[0]
-        kw[k] = v
-    try:
-        return replace(base, **kw)
-    except ValueError as exc:
-        raise InputError(str(exc), path) from None
-
-
-def segment_frames(seq: Sequence, params: SegmentParams | None = None,
-                   mapper: Callable[[Callable[[int], Any], list[int]], list[Any]] | None = None,
-                   ) -> tuple[np.ndarray, list[RegionInfo | None], dict[str, str]]:
-    """Segment every frame of ``seq`` (with ``SEQ/segment.json`` overrides applied),
-    going on past frames without a hand.
-
-    ``mapper(fn, indices)`` runs the per-frame work (frames are independent), e.g.
-    :func:`ahs.fit.forked.split_map`; by default one after the other.
-
-    Returns:
-        masks (N, H, W) bool (empty for a frame without a hand), the
-        :class:`RegionInfo` of each frame (None without a hand), and per stem of a
-        frame without a hand, why (the message without the file name).
-    Raises:
-        InputError: a malformed sidecar (naming ``segment.json``).
-    """
-    base = params or SegmentParams()
-    glob_o, per_frame = load_overrides(seq.path)
-    sidecar = seq.path / SIDECAR
-    unknown = sorted(set(per_frame) - set(seq.stems) - {s for s, _ in seq.skipped})
-    if unknown:
-        raise InputError(f"'frames' names stems that are not in the sequence: {unknown[:5]}",
-                         sidecar)
-    p_all = params_for(base, glob_o, sidecar)
-    ps = [params_for(p_all, per_frame[stem], sidecar) if stem in per_frame else p_all for stem in seq.stems]
-
-    def one(i: int) -> tuple[np.ndarray | None, RegionInfo | None, str | None]:
-        try:
-            m, info = segment_frame(seq.depth(i), seq.intrinsics, ps[i], seq.frame_path(i))
-            return m, info, None
-        except InputError as exc:  # segment_frame's only InputError: no hand found
-            return None, None, str(exc).removeprefix(f"{exc.path}: ")
-
-    run = mapper or (lambda fn, items: [fn(x) for x in items])
-    masks = np.zeros((len(seq),) + seq.raw.shape[1:], dtype=bool)
-    infos: list[RegionInfo | None] = []
-    failed: dict[str, str] = {}
-    for i, (m, info, why) in enumerate(run(one, list(range(len(seq))))):
-        if why is None:
-            masks[i] = m
-        else:
-            failed[seq.stems[i]] = why
-        infos.append(info)
-    return masks, infos, failed
-
-
-def segment_sequence(seq: Sequence, params: SegmentParams | None = None,
-                     return_info: bool = False) -> Any:
-    """Segment every frame of ``seq`` (with ``SEQ/segment.json`` overrides applied).
-
-    Every frame must have a hand (the masks are of all frames); use
-    :func:`segment_frames` to go on past frames without one.
-
-    Returns:
-        masks (N, H, W) bool, or (masks, [RegionInfo] * N) with ``return_info``.
-    Raises:
-        InputError: "SEQ: no hand found in any frame (...)" when no frame has a hand,
-            "<frame file>: no hand found (...)" for the first frame without one when
-            others have one, or a malformed sidecar (naming ``segment.json``).
-    """
-    masks, infos, failed = segment_frames(seq, params)
-    if failed and len(failed) == len(seq):
-        raise InputError(f"no hand found in any frame ({no_hand_summary(seq, failed)})",
-                         seq.path)
-    for i, stem in enumerate(seq.stems):
-        if stem in failed:
-            raise InputError(failed[stem], seq.frame_path(i))
-    return (masks, infos) if return_info else masks
-
-
-def no_hand_summary(seq: Sequence, failed: dict[str, str], n: int = 2) -> str:
-    """``"1.png: <why>; 2.png: <why>; ... (N frames)"`` for the first ``n`` frames of
-    ``failed`` (stem -> "no hand found (why)", as from :func:`segment_frames`)."""
-    def why(reason: str) -> str:
-        r = reason.removeprefix("no hand found").lstrip(": ")
-        return (r[1:-1] if r.startswith("(") and r.endswith(")") else r) or reason
-
-    items = [f"{seq.frame_path(i).name}: {why(failed[s])}" for i, s in enumerate(seq.stems)
-             if s in failed]
-    more = f"; ... ({len(items)} frames)" if len(items) > n else ""
-    return "; ".join(items[:n]) + more
-
-
-def save_masks(seq: Sequence, masks: npt.ArrayLike, out_dir: str | Path, force: bool = False) -> list[Path]:
-    """Write ``<stem>_mask.png`` (8-bit, 255 = hand) and ``<stem>_overlay.png`` (depth in
-    grey, near = bright, hand tinted red) for each frame; returns the overlay paths.
-
-    ``out_dir`` is written as a whole, atomically: it must be new or empty, or an
-    earlier mask folder (replaced only with ``force``), and never the sequence or a
-    folder holding or inside it (:func:`ahs.io.outputs.check_output`).
-    """
-    from ahs.io.atomic import atomic_dir
-    from ahs.io.outputs import check_output
-
-    m = np.asarray(masks, dtype=bool)
-    if m.shape != seq.raw.shape:
-        raise ValueError(f"masks {m.shape} do not match the sequence {seq.raw.shape}")
-    out = Path(out_dir)
-    check_output(out, "masks", force, inputs=(seq.path,))
-    names = []
-    with atomic_dir(out, kind="masks") as tmp:
-        for i, stem in enumerate(seq.stems):
-            Image.fromarray((m[i] * 255).astype(np.uint8)).save(tmp / f"{stem}_mask.png", format="PNG")
-            Image.fromarray(overlay_image(seq.depth(i), m[i])).save(tmp / f"{stem}_overlay.png", format="PNG")
-            names.append(out / f"{stem}_overlay.png")
-    return names
-
-
-def overlay_image(depth: npt.ArrayLike, mask: npt.ArrayLike) -> np.ndarray:
-    """(H, W, 3) uint8: depth as grey (near bright, no measurement black), mask in red."""
-    z = np.asarray(depth, dtype=np.float64)
-    m = np.asarray(mask, dtype=bool)
-    valid = z > 0
-    g = np.zeros(z.shape)
-    if valid.any():
-        lo, hi = np.percentile(z[valid], [1, 99])
-        g = np.clip(1 - (z - lo) / max(hi - lo, 1e-6), 0, 1) * 0.8 + 0.2
-        g[~valid] = 0
-    rgb = np.repeat((g * 255)[..., None], 3, axis=-1)
-    rgb[m] = rgb[m] * np.array([0.4, 0.15, 0.15]) + np.array([153.0, 0.0, 0.0])
-    return rgb.astype(np.uint8)
 
 
 # -- internals -------------------------------------------------------------------------
@@ -939,19 +677,3 @@ def _add_back_edges(mask: np.ndarray, z: np.ndarray, edge: np.ndarray, jump: flo
             break
         out |= new
     return out
-
-
-def _check_override_keys(d: dict[str, Any], path: Path, stem: str | None = None) -> None:
-    allowed = {f.name for f in fields(SegmentParams)}
-    bad = sorted(set(d) - allowed)
-    if bad:
-        where = f" for frame {stem!r}" if stem else ""
-        raise InputError(f"unknown key(s) {bad}{where}; allowed: {sorted(allowed)}", path)
-
-
-def _num_list(v: Any, n: int, key: str, path: str | Path) -> tuple[float, ...]:
-    if not isinstance(v, (list, tuple)) or len(v) != n or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-        raise InputError(f"{key} must be {'a number' if n == 1 else f'a list of {n} numbers'}, "
-                         f"got {v!r}", path)
-    return tuple(float(x) for x in v)
