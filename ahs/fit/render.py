@@ -26,6 +26,7 @@ start (the correspondence fit's, or none).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -57,7 +58,8 @@ class RenderConfig:
             frame stay under ``explicit_max_rows``, the operator above (full
             resolution), where forming per-pixel Jacobian rows would cost more than
             rendering.
-        time_budget_s: wall-clock budget of the LM loop (0 = none).
+        time_budget_s: wall-clock budget of the LM loop, seconds (inf, the default: none;
+            as the correspondence fit's, null in result.json).
         unknowns: which blocks move: any of "core", "kappa", "theta".
         mu0: initial LM damping (relative to diag(J^T J)).
         ftol: stop when an accepted step lowers the energy by less than ftol * E.
@@ -67,13 +69,13 @@ class RenderConfig:
             makes the energy piecewise smooth: near the optimum, steps keep failing at
             ever larger damping).
         energy: the energy (:class:`ahs.fit.render_energy.RenderEnergyConfig`,
-            TOML ``[render.energy]`` and ``[render.energy.energy]`` for the priors).
+            TOML ``[render.energy]`` and ``[render.energy.priors]`` for the priors).
     """
 
     iterations: int = 25
     jacobian: str = "auto"
     explicit_max_rows: int = 3000
-    time_budget_s: float = 0.0
+    time_budget_s: float = math.inf
     unknowns: tuple[str, ...] = ("core", "kappa", "theta")
     mu0: float = 1e-3
     ftol: float = 1e-5
@@ -91,8 +93,9 @@ class RenderConfig:
             raise ValueError(f"unknowns must be a non-empty subset of core, kappa, theta; got {list(self.unknowns)}")
         if self.coarse_stride < 0:
             raise ValueError(f"coarse_stride must be >= 0, got {self.coarse_stride}")
-        if not self.time_budget_s >= 0 or not self.mu0 > 0 or not self.ftol >= 0:
-            raise ValueError("time_budget_s and ftol must be >= 0, mu0 > 0")
+        if not self.time_budget_s > 0 or not self.mu0 > 0 or not self.ftol >= 0:
+            raise ValueError("time_budget_s and mu0 must be > 0 (leave time_budget_s out for no budget), "
+                             "ftol >= 0")
 
 
 class RenderFitter:
@@ -165,7 +168,7 @@ class RenderFitter:
         ev0 = prob.evaluate(state, False)
         lm_cfg = LMConfig(max_iterations=cfg.iterations, mu0=cfg.mu0, ftol=cfg.ftol,
                           max_rejections=cfg.max_rejections, solve_threads=solve_threads,
-                          time_budget_s=cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf"))
+                          time_budget_s=cfg.time_budget_s)
         mode = jacobian_mode(cfg.jacobian, prob, cfg.explicit_max_rows)
 
         def evaluate(st, jac):

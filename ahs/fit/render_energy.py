@@ -152,8 +152,9 @@ class RenderEnergyConfig:
         lambda_depth, lambda_points, lambda_silhouette: term weights.
         points_equivalent: each frame's data counts as this many independent points
             (see the module docstring); 0 disables the normalisation (weight 1 per pixel).
-        energy: the shared priors' weights (:class:`ahs.fit.energy.EnergyConfig`; its
-            data and normal weights are not used here).
+        priors: the weights of the priors both fitters share
+            (:class:`ahs.fit.energy.EnergyConfig`, TOML ``[render.energy.priors]``; its
+            data, normal and silhouette weights are not used here).
     """
 
     stride: int = 4
@@ -170,7 +171,7 @@ class RenderEnergyConfig:
     lambda_points: float = 1.0
     lambda_silhouette: float = 1.0
     points_equivalent: float = 800.0
-    energy: en.EnergyConfig = field(default_factory=en.EnergyConfig)
+    priors: en.EnergyConfig = field(default_factory=en.EnergyConfig)
 
     def __post_init__(self) -> None:
         if not 1 <= self.stride <= 64:
@@ -524,9 +525,9 @@ class RenderProblem:
         self.model, self.cfg, self.data = model, cfg, data
         self.intr: Intrinsics = data.intrinsics
         self.F = data.n_frames
-        self.L = cfg.energy.length_unit
+        self.L = cfg.priors.length_unit
         self.prior = en.Problem(model, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), self.F,
-                                cfg.energy, active=tuple(active), use_instances=False, frame_gaps=frame_gaps)
+                                cfg.priors, active=tuple(active), use_instances=False, frame_gaps=frame_gaps)
         self.layout = self.prior.layout
         self.tess = model.tessellation(cfg.level)
         self.W = sp.csr_matrix(self.tess.W)
