@@ -63,7 +63,6 @@ trial step, accepted or not, is one iteration); ``time_budget_s``; damping above
 from __future__ import annotations
 
 import contextlib
-
 import math
 import time
 from dataclasses import dataclass, field
@@ -641,7 +640,7 @@ def levenberg_marquardt(
         try:
             with _blas_threads(config.solve_threads):
                 if matrix_free:
-                        delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
+                    delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
                 else:
                     delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
                                          precond_blocks, Tm, cache)

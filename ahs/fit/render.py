@@ -147,9 +147,7 @@ class RenderFitter:
     def fit_problem(self, prob: RenderProblem, init: FitParams, t0: float | None = None) -> FitOutcome:
         """:meth:`fit` on a prepared :meth:`problem` (its counters then tell the cost)."""
         from ahs.config import to_dict
-        from threadpoolctl import threadpool_limits
-
-        from threadpoolctl import threadpool_info
+        from threadpoolctl import threadpool_info, threadpool_limits
 
         t0 = time.perf_counter() if t0 is None else t0
         # The linear solve gets the BLAS threads the caller allows (a study worker

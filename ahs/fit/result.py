@@ -402,6 +402,8 @@ def write_fit(
             write_ply(tmp / "frames" / f"{stem}.ply", V, F)
         # The hand masks the fit saw, so that what is drawn from the fit (ahs report)
         # shows its data without segmenting the sequence again.
+        from ahs.segment.images import write_mask
+
         (tmp / "masks").mkdir()
         for fr in data.frames:
             write_mask(tmp / "masks" / f"{fr.stem}.png", fr.mask)
@@ -413,26 +415,18 @@ def write_fit(
 
 
 # -- reading ------------------------------------------------------------------------------------
-def write_mask(path: Path, mask: np.ndarray) -> None:
-    """A hand mask (H, W) bool as an 8-bit PNG, 255 = hand (as ``ahs segment`` writes them)."""
-    from PIL import Image
-
-    Image.fromarray(np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)).save(path, format="PNG")
-
-
 def read_masks(fit_dir: str | Path, stems: Any) -> dict[str, np.ndarray] | None:
     """The hand masks a fit was fitted to, ``{stem: (H, W) bool}``, from its
     ``masks/<stem>.png``; None when the fit has none for some of ``stems`` (fits of
     earlier versions)."""
-    from PIL import Image
+    from ahs.segment.images import read_mask
 
     out = {}
     for stem in stems:
         f = Path(fit_dir) / "masks" / f"{stem}.png"
         if not f.is_file():
             return None
-        with Image.open(f) as im:
-            out[stem] = np.asarray(im.convert("L")) >= 128
+        out[stem] = read_mask(f)
     return out
 
 

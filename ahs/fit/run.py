@@ -196,9 +196,8 @@ def run_fit(
             timings[f"{before}_metrics_s"] = time.perf_counter() - t_m
             _stage("{}: E_d2m {E_d2m_mm:.2f} mm, E_m2d {E_m2d_px:.2f} px".format(
                 before, **stages[before]["metrics"]), quiet)
-        fitter = _fitter(name, cfg, quiet)
         cb, close_display = progress.lm_display("ahs fit", quiet)
-        fitter.callback = cb
+        fitter = _fitter(name, cfg, quiet, cb)
         try:
             got = fitter.fit(model, data, params)
         finally:
@@ -236,14 +235,15 @@ METHOD_STAGES: dict[str, tuple[str, ...]] = {
     "correspondence": ("correspondence",), "render": ("render",), "both": ("correspondence", "render")}
 
 
-def _fitter(name: str, cfg: "FitConfig", quiet: bool) -> Any:
-    """The fitter of one stage of :data:`METHOD_STAGES`, announced on stderr."""
+def _fitter(name: str, cfg: "FitConfig", quiet: bool, callback: Any) -> Any:
+    """The fitter of one stage of :data:`METHOD_STAGES` with its LM ``callback``,
+    announced on stderr."""
     if name == "correspondence":
         _stage("correspondence fit (lifted LM)", quiet)
-        return CorrespondenceFitter(cfg.correspondence)
+        return CorrespondenceFitter(cfg.correspondence, callback=callback)
     _stage(f"render-and-compare refinement ({cfg.render.energy.stride}x stride, level "
            f"{cfg.render.energy.level} surface)", quiet)
-    return RenderFitter(cfg.render)
+    return RenderFitter(cfg.render, callback=callback)
 
 
 def _merge(first: Any, second: Any) -> Any:

@@ -10,7 +10,7 @@ from PIL import Image
 
 from ahs.io.sequence import Sequence
 
-__all__ = ["save_masks", "overlay_image"]
+__all__ = ["save_masks", "overlay_image", "write_mask", "read_mask"]
 
 
 def save_masks(seq: Sequence, masks: npt.ArrayLike, out_dir: str | Path, force: bool = False) -> list[Path]:
@@ -32,10 +32,22 @@ def save_masks(seq: Sequence, masks: npt.ArrayLike, out_dir: str | Path, force: 
     names = []
     with atomic_dir(out, kind="masks") as tmp:
         for i, stem in enumerate(seq.stems):
-            Image.fromarray((m[i] * 255).astype(np.uint8)).save(tmp / f"{stem}_mask.png", format="PNG")
+            write_mask(tmp / f"{stem}_mask.png", m[i])
             Image.fromarray(overlay_image(seq.depth(i), m[i])).save(tmp / f"{stem}_overlay.png", format="PNG")
             names.append(out / f"{stem}_overlay.png")
     return names
+
+
+def write_mask(path: str | Path, mask: npt.ArrayLike) -> None:
+    """A hand mask (H, W) bool as an 8-bit PNG, 255 = hand (``ahs segment``'s and a fit's
+    ``masks/``)."""
+    Image.fromarray(np.asarray(mask, dtype=bool).astype(np.uint8) * 255).save(path, format="PNG")
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """(H, W) bool: a mask written by :func:`write_mask` (any grey PNG: >= 128 is hand)."""
+    with Image.open(path) as im:
+        return np.asarray(im.convert("L")) >= 128
 
 
 def overlay_image(depth: npt.ArrayLike, mask: npt.ArrayLike) -> np.ndarray:
