@@ -26,7 +26,7 @@ Unknowns (see :class:`State`)
 -----------------------------
 * ``core`` V_c (M, 3): the user's core control mesh in the rest pose (at the user's
   bone lengths and scale).
-* ``kappa`` (1 + B,): global scale and bone-length scales.
+* ``kappa`` (2 + B,): global scale, bone-length scales and palm width.
 * ``theta`` (F, P): pose per frame.
 * ``inst`` V_f (F, M, 3): each frame's *rest-pose* instance mesh (paper: "instance
   meshes", related to the core by ARAP).  The posed instance surface of frame f is
@@ -157,8 +157,20 @@ scale      sqrt(lambda_scale) (kappa - 1), the supplement's 1000 for every entry
            error stayed -0.81 mm).  What the core cannot carry is the skeleton: the
            joints are a function of ``kappa`` alone, so a narrower core palm leaves the
            fingers turning about the template's knuckles, which the bent frames see.
-           Palm width belongs in the kinematic shape (joints moving with it, as
-           :func:`ahs.model.shape.apply_shape` moves them), not in this prior.
+           So the palm width is now in the kinematic shape (``kappa[-1]``, joints
+           moving with it as :func:`ahs.model.shape.apply_shape` moves them, see
+           :mod:`ahs.model.kinematics`), with its own prior weight
+           (``lambda_palm_width``).  Measured on the training subjects 100-105 (15
+           frames, 500 points, correspondence fits), pinned at 1 (weight 1e8) against
+           free (500; 150 gave the same to 0.01 mm): template simulator rest model
+           0.405 -> 0.331 mm (subject 100, p = 1.062: 0.49 -> 0.23 mm, fitted w 1.065;
+           104, p = 0.940: 0.45 -> 0.36 mm, w 0.955), bone MAE 0.84 -> 0.84 mm, posed
+           0.76 -> 0.73 mm; reference simulator rest 0.78 -> 0.79 mm, bone MAE 1.70 ->
+           1.75 mm, signed +0.75 -> +0.88 mm.  The reference simulator's palm width
+           widens the palm's flesh about each metacarpal and hardly spreads the
+           knuckles (:func:`ahs.sensor.reference_sim.shape_rest`), so its ``w`` is not
+           this one (fitted 0.95-1.03 for true 0.96-1.15), and what lengthens its bones
+           is still open.
 
 All term functions are pure; :class:`Problem` assembles them into one sparse J.
 The Jacobians are checked against central differences in tests/fit/test_energy.py.
@@ -263,6 +275,11 @@ class EnergyConfig:
             every entry of kappa).  Measured on the training subjects: 100 for the
             global scale with 5000 for the bone scales gave rest errors 0.56 / 0.83 mm
             against 0.53 / 0.65 mm with the supplement's single weight, so it stays None.
+        lambda_palm_width: weight of ``(w - 1)^2``, the palm width's pull to the
+            template's (``w`` = ``kappa[-1]``, :mod:`ahs.model.kinematics`; not in the
+            supplement, whose skeleton cannot widen).  500 is a Gaussian prior of sd
+            4.5 %, the spread of adult hand breadth over hand length
+            (:mod:`ahs.model.subjects`); None = lambda_scale.
         scale_digit_share: ``rho`` in [0, 1): the share of each phalanx's prior variance
             that the bones of one digit have in common (:func:`scale_prior_root`).  0 is
             the supplement's independent prior on every bone scale.  Hands vary more in
@@ -298,6 +315,7 @@ class EnergyConfig:
     m2d_sigma_px: float = 0.0
     m2d_occupied_m: float = 0.02
     lambda_global_scale: float | None = None
+    lambda_palm_width: float | None = 500.0
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
     scale_digit_share: float = 0.0
@@ -402,34 +420,37 @@ _SECOND = {"uu": tab.D_U @ tab.D_U, "uv": tab.D_U @ tab.D_V, "vv": tab.D_V @ tab
 
 
 def scale_prior_root(bone_digit: np.ndarray, lambda_scale: float, lambda_global: float,
-                     digit_share: float = 0.0) -> np.ndarray:
-    """The square root ``W`` (S, S), S = 1 + B, of the scale term's information matrix.
+                     digit_share: float = 0.0, lambda_width: float | None = None) -> np.ndarray:
+    """The square root ``W`` (S, S), S = 2 + B, of the scale term's information matrix.
 
     The scale term is ``W (kappa - 1)``, so its energy is ``(kappa - 1)^T W^T W (kappa - 1)``,
     a Gaussian prior on ``kappa`` of mean 1 (the template) and covariance
     ``(W^T W)^-1``: the global scale ``kappa_0`` with variance ``1 / lambda_global``, and
     the bone scales with variance ``sigma^2 = 1 / lambda_scale`` each.  Bones of one digit
     (``bone_digit`` >= 0 the same) have covariance ``digit_share * sigma^2`` with each
-    other; the wrist and the metacarpals (``bone_digit`` -1) are independent.  With
-    ``digit_share`` 0 this is the supplement's ``sqrt(lambda_scale) (kappa - 1)`` for every
-    entry (Taylor et al. 2014 supplement, sec. 2), exactly.
+    other; the wrist and the metacarpals (``bone_digit`` -1) are independent; the palm
+    width ``kappa_{B+1}`` has variance ``1 / lambda_width``.  With ``digit_share`` 0 and
+    ``lambda_width`` None this is the supplement's ``sqrt(lambda_scale) (kappa - 1)`` for
+    every entry (Taylor et al. 2014 supplement, sec. 2), exactly.
 
     Args:
         bone_digit: (B,) digit of each bone, -1 for none.
         lambda_scale, lambda_global: the weights (0 gives a zero row: no prior there).
         digit_share: ``rho`` in [0, 1).
+        lambda_width: the palm width's weight; None = ``lambda_scale``.
 
     Returns:
         (S, S): diagonal but for one upper-triangular block per digit (the transposed
         Cholesky factor of that block's information matrix); row and column 0 are the
-        global scale.
+        global scale, the last the palm width.
     """
     d = np.asarray(bone_digit, dtype=np.int64)
-    S = 1 + len(d)
+    S = 2 + len(d)
     W = np.zeros((S, S))
     W[0, 0] = np.sqrt(lambda_global)
-    idx = np.arange(1, S)
+    idx = np.arange(1, S - 1)
     W[idx, idx] = np.sqrt(lambda_scale)
+    W[S - 1, S - 1] = np.sqrt(lambda_scale if lambda_width is None else lambda_width)
     if digit_share > 0 and lambda_scale > 0:
         for g in np.unique(d[d >= 0]):
             cols = 1 + np.flatnonzero(d == g)
@@ -753,9 +774,9 @@ class Problem:
         self.use_instances = bool(use_instances)
         em = self.em
         self.M, self.S, self.P, self.N = em.n_vertices, em.n_shape, em.n_pose, len(self.points)
-        digits = em.bone_digit if em.bone_digit is not None else np.full(self.S - 1, -1)
+        digits = em.bone_digit if em.bone_digit is not None else np.full(self.S - 2, -1)
         self.scale_root = scale_prior_root(digits, config.lambda_scale, config.global_scale_weight,
-                                           config.scale_digit_share)
+                                           config.scale_digit_share, config.lambda_palm_width)
         self.layout = Layout.build(active, self.M, self.S, self.F, self.P, self.N, self.use_instances)
         self.frame_slices = [np.flatnonzero(self.point_frame == f) for f in range(self.F)]
         U = np.ones(self.P)

@@ -48,8 +48,13 @@ Mesh = tuple[npt.ArrayLike, npt.ArrayLike]
 def true_params(model: Any, gt: dict[str, Any]) -> FitParams:
     """The simulator's true parameters (``gt/params.json`` as a dict) as :class:`FitParams`
     of ``model``: the template retargeted to the true bone lengths, the true poses, no
-    instance offsets.  Evaluation and benchmarks only; no fitter reads ``gt/``."""
-    kappa = np.asarray(gt["kappa"], dtype=np.float64)
+    instance offsets.  Evaluation and benchmarks only; no fitter reads ``gt/``.
+
+    The palm width is the simulated subject's (``shape.palm_width``; the simulator's
+    own ``kappa`` poses a skeleton already widened, so its last entry is 1)."""
+    B = model.n_bones
+    kappa = np.asarray(gt["kappa"], dtype=np.float64)[:1 + B]
+    kappa = np.append(kappa, float((gt.get("shape") or {}).get("palm_width", 1.0)))
     theta = np.asarray([f["theta"] for f in gt["frames"]], dtype=np.float64)
     core = model.rest_vertices(kappa).points
     return FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))

@@ -369,7 +369,8 @@ def write_fit(
                 "kappa": p.kappa,
                 "global_scale": p.kappa[0],
                 "bone_names": names,
-                "bone_scales": {n: v for n, v in zip(names, p.kappa[1:])},
+                "bone_scales": {n: v for n, v in zip(names, p.kappa[1:1 + len(names)])},
+                "palm_width": p.kappa[1 + len(names)],
                 "bone_lengths_mm": {n: float(v) for n, v in
                                     zip(names, np.linalg.norm(tails.points - heads.points, axis=1) * 1e3)},
                 "core": "control.ply",
@@ -473,6 +474,8 @@ def read_fit(out: str | Path) -> FitResult:
         shape = doc["parameters"]["shape"]
         pose = doc["parameters"]["pose"]
         kappa = np.asarray(shape["kappa"], dtype=np.float64)
+        if kappa.ndim == 1 and len(kappa) == 1 + len(shape["bone_names"]):
+            kappa = np.append(kappa, 1.0)  # written before the palm width was a shape parameter
         theta = np.asarray([pose[s]["theta"] for s in stems], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"malformed result.json (missing or bad {exc})", rj) from None

@@ -85,7 +85,8 @@ class FitParams:
 
     Attributes:
         core: (M, 3) the user's core control mesh in the rest pose, metres.
-        kappa: (1 + B,) global scale and bone length scales.
+        kappa: (2 + B,) global scale, bone length scales and palm width
+            (:mod:`ahs.model.kinematics`).
         theta: (F, n_pose) per-frame pose (global rigid transform in the camera frame
             and joint rotations).
         instance: (F, M, 3) per-frame instance offsets of the control mesh from the

@@ -46,10 +46,11 @@ QUANTITY_NAMES = ("digit1_mm", "digit2_mm", "digit3_mm", "digit4_mm", "digit5_mm
 
 
 def group_matrix(bone_names: tuple[str, ...] | list[str]) -> np.ndarray:
-    """(1 + B, 7) 0/1 matrix: which z moves which kappa entry (the wrist: none)."""
+    """(2 + B, 7) 0/1 matrix: which z moves which kappa entry (the wrist and the palm
+    width: none; the palm width stays at the fit)."""
     digit = digit_of_bone(bone_names)
     B = len(bone_names)
-    G = np.zeros((1 + B, len(NAMES)))
+    G = np.zeros((2 + B, len(NAMES)))
     G[0, 0] = 1.0
     for b in range(B):
         if digit[b] >= 0:
@@ -74,7 +75,7 @@ class ShapeSpace:
     Attributes:
         model: the HandModel.
         fit: the fitted parameters (z = 0).
-        G: (1 + B, 7) group matrix.
+        G: (2 + B, 7) group matrix.
         prior_mean: (7,) prior mean of ``z`` (``-`` the fit's group log-factors).
         prior_sd: (7,) prior standard deviations.
     """
@@ -104,7 +105,7 @@ class ShapeSpace:
         return len(NAMES)
 
     def kappa(self, z: np.ndarray) -> np.ndarray:
-        """(1 + B,) kappa for z (7,)."""
+        """(2 + B,) kappa for z (7,)."""
         return np.asarray(self.fit.kappa) * np.exp(self.G @ np.asarray(z, dtype=np.float64))
 
     def core(self, z: np.ndarray) -> np.ndarray:
@@ -124,15 +125,18 @@ class ShapeSpace:
         """(B,) bone lengths for z (7,), mm; for z (n, 7): (n, B).
 
         One z: the rest skeleton's joints (:func:`ahs.model.kinematics.joint_positions`).
-        Many: bone b's length is ``kappa_0 kappa_{1+b}`` times a constant (the
-        kinematics scale each bone's offset by both), so ``L(z) = L(0) exp(G z)_0
-        exp(G z)_{1+b}`` exactly, for a whole chain at once (tests check it against
-        the joints).
+        Many: bone b's rest vector is ``s l_b S_b(beta_b, w) e_y`` in its own frame
+        (rotations keep its norm), so ``L(z) = s l_b |beta_b e_y + (w - 1) X_b e_y|``
+        exactly, for all bones and samples at once (tests check it against the joints).
         """
         z = np.asarray(z, dtype=np.float64)
         if z.ndim == 2:
-            E = np.exp(z @ self.G.T)  # (n, 1 + B)
-            return self.bone_lengths_mm(np.zeros(self.ndim))[None, :] * E[:, :1] * E[:, 1:]
+            skel = self.model.skeleton
+            B = skel.n_bones
+            K = np.asarray(self.fit.kappa)[None, :] * np.exp(z @ self.G.T)  # (n, 2 + B)
+            v = (K[:, B + 1, None, None] - 1.0) * skel.width_axes()[None, :, :, 1]  # (n, B, 3)
+            v[:, :, 1] += K[:, 1:B + 1]
+            return 1e3 * K[:, :1] * skel.lengths[None, :] * np.linalg.norm(v, axis=2)
         h, t = kin.joint_positions(self.model.skeleton, kin.identity_pose(self.model.n_bones), self.kappa(z))
         return 1e3 * np.linalg.norm(t.points - h.points, axis=1)
 

@@ -16,9 +16,9 @@ global rigid transform; ``phi_b`` is the exponential-map rotation of bone ``b``
 relative to its parent, in the parent-aligned rest frame of ``b``.  The root has no
 rotation of its own: the global transform plays that role.
 
-Shape ``kappa`` (``n_shape(B) = 1 + B`` values)::
+Shape ``kappa`` (``n_shape(B) = 2 + B`` values)::
 
-    kappa = [s, beta_0, ..., beta_{B-1}]
+    kappa = [s, beta_0, ..., beta_{B-1}, w]
 
 ``s`` is the global isotropic scale (about the rest-frame origin, the wrist) and
 ``beta_b`` the length scale of bone ``b``: it stretches the bone along its own axis,
@@ -26,8 +26,13 @@ which moves its tail and the heads of its children.  For chain bones, whose chil
 head is the parent's tail, this is exactly the supplement's translation
 ``beta_b(kappa) * t_hat_b``; for the wrist, with five children spread across the palm,
 only the proximal-distal component of each offset is scaled, so the palm lengthens
-without widening (palm width is a separate shape parameter, see
-:mod:`ahs.model.shape`).  The template has ``kappa = [1, 1, ..., 1]``.
+without widening.  ``w`` is the palm width: the palm bones (:attr:`Skeleton.palm`, the
+wrist and the metacarpals) stretch across the hand (rest-frame ``x``) by ``w`` about
+their heads, which spreads the knuckles and carries each digit sideways with its base
+joint, as :func:`ahs.model.shape.apply_shape` widens a simulated hand (the supplement
+has no such parameter: without it the joints cannot follow a wide palm, and the
+global scale took the width on, lengthening every bone; see :mod:`ahs.fit.energy`).
+The template has ``kappa = [1, 1, ..., 1]``.
 
 Transforms
 ----------
@@ -38,7 +43,10 @@ Local transforms (supplement eq. 1-2)::
     G_b(theta, kappa) = [R_g | t_g] [s I | 0] C_b
 
 with ``R_hat_b = F_pi^T F_b``, ``t_hat_b = F_pi^T (h_b - h_pi)`` and
-``D(beta) = diag(1, beta, 1)``.  The global transform ``G_glob`` is the isotropic
+``D(beta) = diag(1, beta, 1)``.  The palm width replaces ``D(beta_b)`` by the
+bone's stretch ``S_b(beta_b, w) = D(beta_b) + (w - 1) X_b`` with
+``X_b = F_b^T e_x e_x^T F_b`` for palm bones and 0 for digit bones (linear in both,
+so every derivative is exact).  The global transform ``G_glob`` is the isotropic
 scale followed by the rigid transform, as the supplement says.
 
 Skinning: a rest-pose mesh ``V`` of the *user* (already at the user's bone lengths)
@@ -90,12 +98,15 @@ class Skeleton:
         lengths: (B,) bone lengths (head to tail), metres.
         frames: (B, 3, 3) rest orientation of each bone frame: columns are the local
             x (flexion), y (along the bone), z (abduction) axes in the rest frame.
+        palm: (B,) bool, the bones that stretch across the hand with the palm width
+            ``w`` (wrist and metacarpals), or None: ``w`` then moves nothing.
     """
 
     parents: np.ndarray
     heads: np.ndarray
     lengths: np.ndarray
     frames: np.ndarray
+    palm: np.ndarray | None = None
 
     @property
     def n_bones(self) -> int:
@@ -103,15 +114,30 @@ class Skeleton:
 
     @staticmethod
     def from_template(template: Any) -> "Skeleton":
-        """Build from anything with ``parents``, ``heads``, ``tails``, ``frames``."""
+        """Build from anything with ``parents``, ``heads``, ``tails``, ``frames``.
+
+        With ``bone_names``, the palm bones are those not named ``finger*`` (the
+        template's wrist and metacarpals, see :mod:`ahs.model.template`).
+        """
         heads = np.asarray(template.heads, dtype=np.float64)
         tails = np.asarray(template.tails, dtype=np.float64)
+        names = getattr(template, "bone_names", None)
         return Skeleton(
             parents=np.asarray(template.parents, dtype=np.int64),
             heads=heads,
             lengths=np.linalg.norm(tails - heads, axis=1),
             frames=np.asarray(template.frames, dtype=np.float64),
+            palm=None if names is None else np.array([not str(n).startswith("finger") for n in names]),
         )
+
+    def width_axes(self) -> np.ndarray:
+        """``X_b`` (B, 3, 3): the palm width's stretch of each bone in its own frame,
+        ``F_b^T e_x e_x^T F_b`` for palm bones, 0 for the others (and all, without
+        :attr:`palm`)."""
+        X = np.einsum("bi,bj->bij", self.frames[:, 0, :], self.frames[:, 0, :])
+        if self.palm is None:
+            return np.zeros_like(X)
+        return X * np.asarray(self.palm, dtype=np.float64)[:, None, None]
 
     def local_rest(self) -> tuple[np.ndarray, np.ndarray]:
         """Rest local rotations ``R_hat`` (B, 3, 3) and offsets ``t_hat`` (B, 3).
@@ -134,8 +160,8 @@ def n_pose(n_bones: int) -> int:
 
 
 def n_shape(n_bones: int) -> int:
-    """Number of shape parameters: global scale and one length scale per bone."""
-    return 1 + n_bones
+    """Number of shape parameters: global scale, one length scale per bone, palm width."""
+    return 2 + n_bones
 
 
 def identity_pose(n_bones: int) -> np.ndarray:
@@ -215,17 +241,20 @@ def exp_map_derivatives(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _chain(
-    skel: Skeleton, phi: np.ndarray, beta: np.ndarray, with_jac: bool
+    skel: Skeleton, phi: np.ndarray, q: np.ndarray, with_jac: bool
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Chained rest-frame transforms ``C_b`` (B, 4, 4) and their derivatives.
 
-    Returns ``C``, ``dC_dphi`` (B, B-1, 3, 4, 4) and ``dC_dbeta`` (B, B, 4, 4)
-    (``None`` when ``with_jac`` is false).  ``phi`` is (B-1, 3), ``beta`` (B,).
-    ``C_b = C_p L_b`` with ``L_b = [R_hat_b exp(phi_b) | beta_p t_hat_b (along y)]``;
+    ``q`` is ``kappa[1:]`` (B + 1,): the bone-length scales ``beta`` then the palm
+    width ``w``.  Returns ``C``, ``dC_dphi`` (B, B-1, 3, 4, 4) and ``dC_dq``
+    (B, B + 1, 4, 4) (``None`` when ``with_jac`` is false).  ``phi`` is (B-1, 3).
+    ``C_b = C_p L_b`` with ``L_b = [R_hat_b exp(phi_b) | S_p(beta_p, w) t_hat_b]``;
     evaluated one tree level at a time (all bones of a level at once).
     """
     B = skel.n_bones
+    beta, w = q[:B], q[B]
     R_hat, t_hat = skel.local_rest()
+    X = skel.width_axes()
     par = skel.parents
     if with_jac:
         Rphi, dRphi = exp_map_derivatives(phi)
@@ -235,28 +264,33 @@ def _chain(
     L[:, 3, 3] = 1.0
     L[0, :3, :3], L[0, :3, 3] = R_hat[0], t_hat[0]
     L[1:, :3, :3] = R_hat[1:] @ Rphi
+    across = np.einsum("bij,bj->bi", X[par[1:]], t_hat[1:])  # dS_p/dw t_hat_b
     off = t_hat[1:].copy()
     off[:, 1] *= beta[par[1:]]
+    off += (w - 1.0) * across
     L[1:, :3, 3] = off
     C = np.zeros((B, 4, 4))
     C[0] = L[0]
     dCp = dCb = None
     if with_jac:
         dCp = np.zeros((B, B - 1, 3, 4, 4))
-        dCb = np.zeros((B, B, 4, 4))
+        dCb = np.zeros((B, B + 1, 4, 4))
         dL = np.zeros((B - 1, 3, 4, 4))
         dL[:, :, :3, :3] = np.einsum("bij,bkjl->bkil", R_hat[1:], dRphi)
     for lv in _levels(par):
         p = par[lv]
         C[lv] = C[p] @ L[lv]
         if with_jac:
-            # d(C_p L) = dC_p L + C_p dL; dL is non-zero for phi_b and beta_p only.
+            # d(C_p L) = dC_p L + C_p dL; dL is non-zero for phi_b, beta_p and w only.
             dCp[lv] = dCp[p] @ L[lv][:, None, None]
             dCb[lv] = dCb[p] @ L[lv][:, None]
             dCp[lv, lv - 1] += C[p][:, None] @ dL[lv - 1]
             dLb = np.zeros((len(lv), 4, 4))
             dLb[:, 1, 3] = t_hat[lv, 1]
             dCb[lv, p] += C[p] @ dLb
+            dLw = np.zeros((len(lv), 4, 4))
+            dLw[:, :3, 3] = across[lv - 1]
+            dCb[lv, B] += C[p] @ dLw
     return C, dCp, dCb
 
 
@@ -284,6 +318,7 @@ def _split(skel: Skeleton, theta: np.ndarray, kappa: np.ndarray):
         raise ValueError(f"theta must have shape ({n_pose(B)},), got {theta.shape}")
     if kappa.shape != (n_shape(B),):
         raise ValueError(f"kappa must have shape ({n_shape(B)},), got {kappa.shape}")
+    # kappa[1:] is q = [beta (B), w]: the chain takes both.
     return theta[:3], theta[3:6], theta[6:].reshape(B - 1, 3), kappa[0], kappa[1:]
 
 
@@ -462,11 +497,12 @@ def retarget(
 ) -> Posed:
     """Bring a rest mesh at template bone lengths to the bone lengths ``kappa``.
 
-    Each bone's vertices are stretched by ``beta_b`` along the bone about its head,
-    carried along by the parents' stretches, blended with the skinning weights, and
-    the whole hand is scaled by ``s`` about the wrist::
+    Each bone's vertices are stretched by ``S_b(beta_b, w)`` about its head (along the
+    bone by ``beta_b``; palm bones also across the hand by ``w``), carried along by the
+    parents' stretches, blended with the skinning weights, and the whole hand is
+    scaled by ``s`` about the wrist::
 
-        v'_i = sum_b w_ib  S C_b(0, beta) D(beta_b) C_b(0, 1)^-1  v_i
+        v'_i = sum_b w_ib  S C_b(0, q) S_b(beta_b, w) C_b(0, 1)^-1  v_i
 
     With ``kappa = 1`` this is the identity.  The result is the user's rest mesh to
     pose with :func:`pose_vertices` at the same ``kappa``.
@@ -477,12 +513,14 @@ def retarget(
     """
     B = skel.n_bones
     kappa = np.asarray(kappa, dtype=np.float64)
-    _, _, phi0, s, beta = _split(skel, identity_pose(B), kappa)
-    C, _, dCb = _chain(skel, phi0, beta, jacobian)
-    C1, _, _ = _chain(skel, phi0, np.ones(B), False)
+    _, _, phi0, s, q = _split(skel, identity_pose(B), kappa)
+    C, _, dCb = _chain(skel, phi0, q, jacobian)
+    C1, _, _ = _chain(skel, phi0, np.ones(B + 1), False)
     C1inv = np.linalg.inv(C1)
+    Xw = skel.width_axes()
     D = np.tile(np.eye(4), (B, 1, 1))
-    D[:, 1, 1] = beta
+    D[:, 1, 1] = q[:B]
+    D[:, :3, :3] += (q[B] - 1.0) * Xw
     X = C @ D @ C1inv  # (B, 4, 4) affine, before the global scale
     W = np.asarray(weights, dtype=np.float64)
     V = np.asarray(vertices, dtype=np.float64)
@@ -492,16 +530,17 @@ def retarget(
     pts = s * base
     if not jacobian:
         return Posed(pts)
-    dD = np.zeros((B, B, 4, 4))
+    dD = np.zeros((B, B + 1, 4, 4))
     dD[np.arange(B), np.arange(B), 1, 1] = 1.0
+    dD[:, B, :3, :3] = Xw
     dX = np.einsum("bpij,bjk,bkl->bpil", dCb, D, C1inv) + np.einsum(
         "bij,bpjk,bkl->bpil", C, dD, C1inv
     )
     d_kappa = np.empty((len(V), 3, n_shape(B)))
     d_kappa[:, :, 0] = base
-    # Blend the affine derivatives first (one GEMM, (N, B) @ (B, B*12)), then apply them
-    # to the vertices: einsum's own order for the three-operand product took 78 ms.
-    Z = (W @ dX[:, :, :3, :].reshape(B, -1)).reshape(len(V), B, 3, 4)
+    # Blend the affine derivatives first (one GEMM, (N, B) @ (B, (B+1)*12)), then apply
+    # them to the vertices: einsum's own order for the three-operand product took 78 ms.
+    Z = (W @ dX[:, :, :3, :].reshape(B, -1)).reshape(len(V), B + 1, 3, 4)
     d_kappa[:, :, 1:] = s * np.einsum("npij,nj->nip", Z, Vh)
     return Posed(pts, None, d_kappa, s * A[:, :, :3])
 
@@ -512,21 +551,24 @@ def joint_positions(
     """Posed heads and tails of every bone.
 
     Heads are the origins of ``G_b``; tails are ``G_b`` applied to the stretched bone
-    vector ``(0, beta_b l_b, 0)``.  Rest joints of the user are ``theta = 0``.
+    vector ``S_b(beta_b, w) (0, l_b, 0)``.  Rest joints of the user are ``theta = 0``.
 
     Returns:
         (heads, tails): two :class:`Posed` with points (B, 3) and, if asked,
         d_theta (B, 3, n_pose) and d_kappa (B, 3, n_shape).
     """
     B = skel.n_bones
-    rg, tg, phi, s, beta = _split(skel, theta, kappa)
-    C, dCp, dCb = _chain(skel, phi, beta, jacobian)
+    rg, tg, phi, s, q = _split(skel, theta, kappa)
+    beta, w = q[:B], q[B]
+    C, dCp, dCb = _chain(skel, phi, q, jacobian)
     if jacobian:
         Rg, dRg = exp_map_derivatives(rg)
     else:
         Rg, dRg = exp_map(rg), None
+    across = skel.width_axes()[:, :, 1] * skel.lengths[:, None]  # dS_b/dw (0, l_b, 0)
     tail_local = np.zeros((B, 4))
     tail_local[:, 1] = beta * skel.lengths
+    tail_local[:, :3] += (w - 1.0) * across
     tail_local[:, 3] = 1.0
     head_rest = C[:, :3, 3]
     tail_rest = np.einsum("bij,bj->bi", C[:, :3, :], tail_local)
@@ -555,6 +597,7 @@ def joint_positions(
     # The tail also moves with its own beta through the bone vector.
     dtail_own = s * np.einsum("ij,bj->bi", Rg, C[:, :3, 1] * skel.lengths[:, None])
     out[1][1][np.arange(B), :, 1 + np.arange(B)] += dtail_own
+    out[1][1][:, :, 1 + B] += s * np.einsum("ij,bj->bi", Rg, np.einsum("bij,bj->bi", C[:, :3, :3], across))
     return (
         Posed(heads, out[0][0], out[0][1]),
         Posed(tails, out[1][0], out[1][1]),

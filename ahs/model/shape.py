@@ -67,8 +67,9 @@ class ShapeParams:
 
     @property
     def kappa(self) -> np.ndarray:
-        """The kinematic shape vector ``[s, beta_0..beta_{B-1}]``."""
-        return np.concatenate([[self.scale], np.asarray(self.bone, dtype=np.float64)])
+        """The kinematic shape vector ``[s, beta_0..beta_{B-1}, 1]`` for posing
+        :attr:`ShapedHand.skeleton`, which already has the palm width (its ``w`` is 1)."""
+        return np.concatenate([[self.scale], np.asarray(self.bone, dtype=np.float64), [1.0]])
 
     def to_vector(self) -> np.ndarray:
         """``[scale, bone (B), palm_width, thickness (5)]``."""
@@ -119,7 +120,7 @@ class ShapedHand:
         skeleton: the rest skeleton after palm width (before bone lengths; pose with
             ``kappa`` as usual).
         vertices: (M, 3) the user's rest control mesh (all steps applied).
-        kappa: (1 + B,) the kinematic shape to pose ``vertices`` with.
+        kappa: (2 + B,) the kinematic shape to pose ``vertices`` with.
     """
 
     skeleton: kin.Skeleton

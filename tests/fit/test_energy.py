@@ -480,7 +480,9 @@ def test_scale_prior_root_is_the_supplements_prior_at_no_share_and_the_digit_cov
     em = en.EnergyModel.from_hand(hand)
     d = em.bone_digit
     W0 = en.scale_prior_root(d, 1000.0, 50.0, 0.0)
-    assert np.array_equal(W0, np.diag(np.r_[np.sqrt(50.0), np.full(len(d), np.sqrt(1000.0))]))
+    assert np.array_equal(W0, np.diag(np.r_[np.sqrt(50.0), np.full(len(d) + 1, np.sqrt(1000.0))]))
+    Ww = en.scale_prior_root(d, 1000.0, 50.0, 0.0, lambda_width=500.0)
+    assert Ww[-1, -1] == pytest.approx(np.sqrt(500.0)) and np.array_equal(Ww[:-1, :-1], W0[:-1, :-1])
     rho = 0.59
     W = en.scale_prior_root(d, 1000.0, 50.0, rho)
     cov = np.linalg.inv(W.T @ W)
@@ -489,13 +491,14 @@ def test_scale_prior_root_is_the_supplements_prior_at_no_share_and_the_digit_cov
     same = (d[:, None] == d[None, :]) & (d[:, None] >= 0)
     want = np.where(same, rho / 1000.0, 0.0)
     np.fill_diagonal(want, 1.0 / 1000.0)
-    assert np.allclose(cov[1:, 1:], want, rtol=1e-9, atol=1e-15)
+    assert np.allclose(cov[1:-1, 1:-1], want, rtol=1e-9, atol=1e-15)
     assert cov[0, 0] == pytest.approx(1.0 / 50.0) and np.all(cov[0, 1:] == 0)
+    assert cov[-1, -1] == pytest.approx(1.0 / 1000.0) and np.all(cov[-1, :-1] == 0)
     assert sorted(set(d[d >= 0])) == [0, 1, 2, 3, 4] and np.sum(d < 0) == 5  # wrist, 4 metacarpals
     # A whole digit longer costs less than one of its phalanges alone, per unit of length.
-    k = np.zeros(len(d) + 1)
+    k = np.zeros(len(d) + 2)
     k[1 + np.flatnonzero(d == 2)] = 0.05
-    one = np.zeros(len(d) + 1)
+    one = np.zeros(len(d) + 2)
     one[1 + np.flatnonzero(d == 2)[0]] = 0.05 * np.sqrt(3.0)
     assert np.sum((W @ k) ** 2) < 0.5 * np.sum((W @ one) ** 2)
     # In the problem: the term's residual is W (kappa - 1) and its Jacobian W.

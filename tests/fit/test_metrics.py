@@ -289,7 +289,7 @@ def test_a_known_bone_length_change_is_recovered_per_bone_and_digit(tmp_path):
     model = load_hand("left")
     tmpl = template_rest_model(model, level=2)
     kappa = kin.identity_shape(model.n_bones)
-    kappa[1:] = 1.0 + 0.1 * np.sin(np.arange(model.n_bones))
+    kappa[1:-1] = 1.0 + 0.1 * np.sin(np.arange(model.n_bones))
     heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kappa)
     fitted = M.bone_lengths_mm(heads.points, tails.points)
     _, _, names, seq = _template_case(tmp_path, tmpl.surface, tmpl.lengths_mm)

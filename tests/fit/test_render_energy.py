@@ -135,7 +135,7 @@ def test_residual_jacobian_columns_match_differences(problem):
     ev = prob.evaluate(state, True, A)
     rng = np.random.default_rng(5)
     v = rng.normal(size=prob.layout.n) * 1e-2
-    h = 1e-4
+    h = 3e-5  # central differences' own error is O(h^2) (the ARAP core's curvature: 7e-5 at 1e-4)
     rp = prob.evaluate(prob.retract(state, h * v), False, A)["r"]
     rm = prob.evaluate(prob.retract(state, -h * v), False, A)["r"]
     n_render = len(ev["r"]) - len(prob.prior.evaluate(state, False)["r"])

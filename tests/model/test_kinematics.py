@@ -15,7 +15,9 @@ def random_skeleton(rng: np.random.Generator, n_bones: int = 7) -> K.Skeleton:
     heads[1:] = rng.normal(scale=0.03, size=(n_bones - 1, 3))
     frames = K.exp_map(rng.normal(size=(n_bones, 3)))
     lengths = rng.uniform(0.02, 0.05, n_bones)
-    return K.Skeleton(parents, heads, lengths, frames)
+    palm = rng.random(n_bones) < 0.5  # the palm width stretches these
+    palm[0] = True
+    return K.Skeleton(parents, heads, lengths, frames, palm)
 
 
 def random_mesh(rng, skel, n=40):
@@ -180,9 +182,33 @@ def test_bone_lengths_follow_beta(rng):
     skel = random_skeleton(rng)
     B = skel.n_bones
     theta, kappa = random_params(rng, B)
+    kappa[-1] = 1.0  # the palm width also lengthens palm bones that lie across the hand
     heads, tails = K.joint_positions(skel, theta, kappa)
     L = np.linalg.norm(tails.points - heads.points, axis=1)
-    assert np.allclose(L, kappa[0] * kappa[1:] * skel.lengths)
+    assert np.allclose(L, kappa[0] * kappa[1:-1] * skel.lengths)
+
+
+@pytest.mark.parametrize("hand", ["left", "right"])
+def test_palm_width_moves_the_joints_as_the_shape_model_does(hand):
+    """At template bone lengths, the kinematic palm width ``w`` puts every joint where
+    :func:`ahs.model.shape.apply_shape` moves it (palm joints' x times w, digits
+    shifted with their base), and leaves y and z alone; the mesh follows."""
+    from ahs.model.hand import load_hand
+    from ahs.model.shape import ShapeParams, apply_shape
+
+    m = load_hand(hand)
+    skel, t = m.skeleton, m.template
+    assert np.allclose(skel.heads[0], 0.0)
+    kappa = K.identity_shape(skel.n_bones)
+    kappa[-1] = 1.12
+    heads, tails = K.joint_positions(skel, K.identity_pose(skel.n_bones), kappa)
+    shaped = apply_shape(skel, t.weights, t.vertices, t.bone_names, ShapeParams(palm_width=1.12))
+    want_tails = shaped.skeleton.heads + shaped.skeleton.lengths[:, None] * shaped.skeleton.frames[:, :, 1]
+    assert np.allclose(heads.points, shaped.skeleton.heads, atol=1e-12)
+    assert np.allclose(tails.points, want_tails, atol=1e-12)
+    assert np.ptp(heads.points[:, 0]) > 1.05 * np.ptp(skel.heads[:, 0])  # the fingers spread
+    V = K.retarget(skel, t.weights, t.vertices, kappa).points
+    assert np.allclose(V, shaped.vertices, atol=1e-12)
 
 
 def test_lbs_heads_follow_joint_positions(rng):
