@@ -174,7 +174,7 @@ def test_sidecar_overrides_and_saved_masks(tmp_path):
 @pytest.mark.parametrize("content,match", [
     ("{not json", "not valid JSON"),
     ('{"band": 0.1}', "unknown key"),
-    ('{"box": [1, 2, 3]}', "box must be"),
+    ('{"box": [1, 2, 3]}', "box: expected a list of 4 values"),
     ('{"depth_range_m": [0.9, 0.1]}', "depth_range_m"),
     ('{"frames": {"zz": {"band_m": 0.1}}}', "not in the sequence"),
     ('{"cut_wrist": "yes"}', "true or false"),

@@ -62,6 +62,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ahs.config import to_dict
 from ahs.fit import energy as en
 from ahs.fit import forked
 from ahs.fit.lm import LMConfig, levenberg_marquardt
@@ -87,10 +88,6 @@ class Stage:
     max_iterations: int
     points: int = 0
     silhouette: bool = True
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "unknowns": list(self.unknowns), "max_iterations": self.max_iterations,
-                "points": self.points, "silhouette": self.silhouette}
 
 
 #: The pose stage fits 200 points per frame: a pose has 63 unknowns per frame, and a
@@ -199,35 +196,6 @@ class CorrespondenceConfig:
             bad = set(s.unknowns) - set(en.BLOCKS)
             if bad:
                 raise ValueError(f"stage {s.name!r}: unknown blocks {sorted(bad)}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["energy"] = self.energy.to_dict()
-        d["stages"] = [s.to_dict() for s in self.stages]
-        for k in ("time_budget_s", "reproject_sigmas", "max_uv_step"):
-            if math.isinf(d[k]):
-                d[k] = None
-        return d
-
-    @staticmethod
-    def from_dict(d: dict[str, Any]) -> "CorrespondenceConfig":
-        names = {f.name for f in dataclasses.fields(CorrespondenceConfig)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown correspondence settings: {sorted(unknown)}")
-        kw = dict(d)
-        if "energy" in kw and isinstance(kw["energy"], dict):
-            kw["energy"] = en.EnergyConfig.from_dict(kw["energy"])
-        if "stages" in kw:
-            kw["stages"] = tuple(
-                s if isinstance(s, Stage) else Stage(s["name"], tuple(s["unknowns"]), int(s["max_iterations"]),
-                                                     int(s.get("points", 0)), bool(s.get("silhouette", True)))
-                for s in kw["stages"]
-            )
-        for k in ("time_budget_s", "reproject_sigmas", "max_uv_step"):
-            if k in kw and kw[k] is None:
-                kw[k] = math.inf
-        return CorrespondenceConfig(**kw)
 
 
 # --------------------------------------------------------------------------- #
@@ -630,7 +598,7 @@ class CorrespondenceFitter:
             energies=energies,
             history=history,
             timings=timings,
-            config=cfg.to_dict(),
+            config=to_dict(cfg),
             extra={
                 "variant": cfg.method,
                 "iterations": it_total,

@@ -350,17 +350,6 @@ class EnergyConfig:
     def core_l2_weight(self) -> float:
         return self.lambda_l2 if self.lambda_core_l2 is None else self.lambda_core_l2
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict[str, Any]) -> "EnergyConfig":
-        names = {f.name for f in dataclasses.fields(EnergyConfig)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown energy settings: {sorted(unknown)}")
-        return EnergyConfig(**d)
-
 
 # --------------------------------------------------------------------------- #
 # Robust kernel

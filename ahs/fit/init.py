@@ -59,13 +59,14 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from ahs.config import from_dict, to_dict
 from ahs.fit import forked
 from ahs.fit.types import FitData, FitParams, FrameData
 from ahs.model import kinematics as kin
@@ -154,22 +155,6 @@ class InitConfig:
             raise ValueError("temporal_weight and propagate must be >= 0")
         if any(not g > 0 for g in self.scale_grid) or self.scale_frames < 1:
             raise ValueError("scale_grid values must be > 0 and scale_frames >= 1")
-
-    @staticmethod
-    def from_dict(d: dict[str, Any] | None) -> "InitConfig":
-        if d is None:
-            return InitConfig()
-        if isinstance(d, InitConfig):
-            return d
-        names = {f.name for f in fields(InitConfig)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown init option(s) {unknown} (known: {sorted(names)})")
-        vals = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-        return replace(InitConfig(), **vals)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
 # -- small geometry helpers ---------------------------------------------------------------
@@ -478,7 +463,12 @@ def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | 
         ``theta`` rigid per frame with zero joint rotations, zero instance offsets),
         or ``(params, info)``.
     """
-    cfg = InitConfig.from_dict(config) if not isinstance(config, InitConfig) else config
+    if config is None:
+        cfg = InitConfig()
+    elif isinstance(config, InitConfig):
+        cfg = config
+    else:
+        cfg = from_dict(InitConfig, config, prefix="init.")
     if data.n_frames == 0:
         raise ValueError("no frames to initialise")
     if getattr(model, "handedness", data.handedness) != data.handedness:
@@ -575,6 +565,6 @@ def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | 
         "timings": {"setup_s": t_setup, "hypotheses_s": t_frames, "scale_search_s": t_scale,
                     "propagate_s": t_prop,
                     "total_s": total, "per_frame_s": total / data.n_frames},
-        "config": cfg.to_dict(),
+        "config": to_dict(cfg),
     }
     return params, info

@@ -39,7 +39,8 @@ def segment_frames(seq: Sequence, params: SegmentParams | None = None,
         raise InputError(f"'frames' names stems that are not in the sequence: {unknown[:5]}",
                          sidecar)
     p_all = params_for(base, glob_o, sidecar)
-    ps = [params_for(p_all, per_frame[stem], sidecar) if stem in per_frame else p_all for stem in seq.stems]
+    ps = [params_for(p_all, per_frame[stem], sidecar, f"frames.{stem}.") if stem in per_frame else p_all
+          for stem in seq.stems]
 
     def one(i: int) -> tuple[np.ndarray | None, RegionInfo | None, str | None]:
         try:

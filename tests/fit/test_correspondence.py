@@ -9,6 +9,8 @@ import igl
 import numpy as np
 import pytest
 
+from ahs.config import from_dict, to_dict
+from ahs.errors import InputError
 from ahs.fit import energy as en
 from ahs.fit.correspondence import CorrespondenceConfig, CorrespondenceFitter, Stage
 from ahs.fit.types import FitData, FitOutcome, FitParams, FrameData
@@ -146,11 +148,11 @@ def test_instance_offsets_roundtrip(hand, rng):
 
 def test_config_roundtrip():
     c = CorrespondenceConfig(method="icp", energy=en.EnergyConfig(sigma_x=0.5), time_budget_s=10.0)
-    d = json.loads(json.dumps(c.to_dict()))
-    assert CorrespondenceConfig.from_dict(d) == c
-    assert CorrespondenceConfig.from_dict(CorrespondenceConfig().to_dict()) == CorrespondenceConfig()
-    with pytest.raises(ValueError):
-        CorrespondenceConfig.from_dict({"metod": "icp"})
+    d = json.loads(json.dumps(to_dict(c)))
+    assert from_dict(CorrespondenceConfig, d) == c
+    assert from_dict(CorrespondenceConfig, to_dict(CorrespondenceConfig())) == CorrespondenceConfig()
+    with pytest.raises(InputError, match="did you mean correspondence.method"):
+        from_dict(CorrespondenceConfig, {"metod": "icp"}, prefix="correspondence.")
     with pytest.raises(ValueError):
         CorrespondenceConfig(stages=(Stage("x", ("pose",), 3),))
 

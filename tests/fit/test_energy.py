@@ -42,11 +42,14 @@ def test_kernel_consistent(kind):
 
 
 def test_config_dict_roundtrip():
+    from ahs.config import from_dict, to_dict
+    from ahs.errors import InputError
+
     c = en.EnergyConfig(sigma_x=0.5, kernel="geman_mcclure")
-    assert en.EnergyConfig.from_dict(c.to_dict()) == c
+    assert from_dict(en.EnergyConfig, to_dict(c)) == c
     assert en.EnergyConfig() .lambda_motion == 300 and en.EnergyConfig().sigma_x == 0.3
-    with pytest.raises(ValueError):
-        en.EnergyConfig.from_dict({"lambda_nrom": 1.0})
+    with pytest.raises(InputError, match="did you mean lambda_norm"):
+        from_dict(en.EnergyConfig, {"lambda_nrom": 1.0})
     with pytest.raises(ValueError):
         en.EnergyConfig(kernel="huber")
 

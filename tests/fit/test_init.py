@@ -131,14 +131,17 @@ def test_palm_towards_away_rolled_and_turned_are_not_flipped(tmp_path, hand):
 
 
 def test_config_and_icp():
-    with pytest.raises(ValueError, match="unknown init option"):
-        InitConfig.from_dict({"nope": 1})
+    from ahs.config import from_dict, to_dict
+    from ahs.errors import InputError
+
+    with pytest.raises(InputError, match="unknown key init.nope"):
+        from_dict(InitConfig, {"nope": 1}, prefix="init.")
     for bad in ({"sigma_mm": 0.0}, {"scale_clamp": [1.2, 0.9]}, {"finger_flex": [1.5]},
                 {"render_stride": 0}, {"roll_deg": []}):
-        with pytest.raises(ValueError):
-            InitConfig.from_dict(bad)
-    c = InitConfig.from_dict({"roll_deg": [0.0], "scale": 1.1})
-    assert c.roll_deg == (0.0,) and c.to_dict()["roll_deg"] == [0.0]
+        with pytest.raises(InputError):
+            from_dict(InitConfig, bad)
+    c = from_dict(InitConfig, {"roll_deg": [0.0], "scale": 1.1})
+    assert c.roll_deg == (0.0,) and to_dict(c)["roll_deg"] == [0.0]
     # ICP recovers a small rigid offset of the template from its own surface points.
     from ahs.fit.init import _template
 

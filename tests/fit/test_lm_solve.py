@@ -224,10 +224,12 @@ def test_stage_points_are_an_evenly_spread_subset_of_each_kept_frame():
 
 def test_a_stage_point_count_survives_the_config_round_trip():
     cfg = corr.CorrespondenceConfig(stages=(corr.Stage("pose", ("theta", "corr"), 5, points=123),))
-    back = corr.CorrespondenceConfig.from_dict(cfg.to_dict())
+    from ahs.config import from_dict, to_dict
+
+    back = from_dict(corr.CorrespondenceConfig, to_dict(cfg))
     assert back.stages[0].points == 123 and back == cfg
     old = {"stages": [{"name": "pose", "unknowns": ["theta", "corr"], "max_iterations": 5}]}
-    assert corr.CorrespondenceConfig.from_dict(old).stages[0].points == 0  # configs written before it
+    assert from_dict(corr.CorrespondenceConfig, old).stages[0].points == 0  # configs written before it
 
 
 def test_a_small_dense_system_is_solved_by_dense_cholesky_with_the_same_step(rng, monkeypatch):
