@@ -65,7 +65,7 @@ import numpy as np
 from ahs.config import to_dict
 from ahs.fit import energy as en
 from ahs.fit import forked
-from ahs.fit.lm import LMConfig, levenberg_marquardt
+from ahs.fit.lm import LMConfig, minimise
 from ahs.fit.stopping import stopped_moving
 from ahs.fit.types import FitData, FitOutcome, FitParams
 from ahs.model import kinematics as kin
@@ -389,14 +389,13 @@ class CorrespondenceFitter:
         sub = state.replace(face_idx=state.face_idx[idx], uv=state.uv[idx])
         s_sil = None if sil is None else dataclasses.replace(sil, usable=sil.usable & keep)
         prob = en.Problem(model, pts[idx], nrm[idx], frame_of[idx], F, cfg.energy, stage.unknowns, cfg.use_instances,
-                          gaps, s_sil)
+                          gaps, s_sil, max_uv_step=cfg.max_uv_step)
         lm_cfg = LMConfig(max_iterations=stage.max_iterations, time_budget_s=left, ftol=cfg.ftol,
                           linear_solver=cfg.linear_solver, mu_min=cfg.mu_min, patience=cfg.stop_patience)
         post = self._reprojector(model, prob, pts[idx], nrm[idx], frame_of[idx], F)
-        res = levenberg_marquardt(prob.evaluate, prob.retract, sub, lm_cfg, prob.layout.n_point_blocks, 2, cb, it0,
-                                  {"stage": stage.name, "method": "lifted"}, post, prob.precond_blocks(),
-                                  lambda d, p=prob: p.clip_correspondence_step(d, cfg.max_uv_step),
-                                  stopped_moving(model, cfg.stop_move_mm * 1e-3))
+        res = minimise(prob, sub, lm_cfg, callback=cb, iteration_offset=it0,
+                       extra={"stage": stage.name, "method": "lifted"}, post_step=post,
+                       converged=stopped_moving(model, cfg.stop_move_mm * 1e-3))
         fi, uv = state.face_idx.copy(), state.uv.copy()
         fi[idx], uv[idx] = res.state.face_idx, res.state.uv
         return res.state.replace(face_idx=fi, uv=uv), res
@@ -558,9 +557,8 @@ class CorrespondenceFitter:
                     n_in = min(cfg.icp_inner_iterations, stage.max_iterations - done)
                     lm_cfg = LMConfig(max_iterations=n_in, time_budget_s=left, ftol=0.0,
                                       linear_solver=cfg.linear_solver)
-                    res = levenberg_marquardt(prob.evaluate, prob.retract, state, lm_cfg, 0, 2, cb,
-                                              it_total + done, {"stage": stage.name, "method": "icp"},
-                                              None, prob.precond_blocks())
+                    res = minimise(prob, state, lm_cfg, callback=cb, iteration_offset=it_total + done,
+                                   extra={"stage": stage.name, "method": "icp"})
                     state = res.state
                     done += max(res.iterations, 1)
                     if res.reason in ("gradient", "damping"):

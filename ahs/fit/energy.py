@@ -746,11 +746,18 @@ class Problem:
         config: the energy.
         active: the unknown blocks LM may change (subset of :data:`BLOCKS`).
         use_instances: whether per-frame instance meshes exist.
+        frame_gaps: (F - 1,) video frames between consecutive keyframes (motion term).
+        silhouettes: the observed masks (model-to-data term), or None.
+        max_uv_step: LM's trust region on each correspondence step (:meth:`clip_step`).
+
+    A :class:`ahs.fit.lm.LeastSquaresProblem`: :func:`ahs.fit.lm.minimise` reads its
+    :attr:`point_blocks`, :meth:`precond_blocks` and :meth:`clip_step`.
     """
 
     def __init__(self, model: Any, points: np.ndarray, normals: np.ndarray, point_frame: np.ndarray,
                  n_frames: int, config: EnergyConfig, active=BLOCKS, use_instances: bool = True,
-                 frame_gaps: np.ndarray | None = None, silhouettes: Silhouettes | None = None):
+                 frame_gaps: np.ndarray | None = None, silhouettes: Silhouettes | None = None,
+                 max_uv_step: float = float("inf")):
         self.model = model
         self.em = _energy_model(model)
         self.points = np.asarray(points, dtype=np.float64)
@@ -778,6 +785,7 @@ class Problem:
         if silhouettes is not None and len(silhouettes.inside) != self.F:
             raise ValueError(f"{len(silhouettes.inside)} silhouettes for {self.F} frames")
         self.silhouettes = silhouettes if config.lambda_m2d > 0 else None
+        self.max_uv_step = float(max_uv_step)
         self._column_map: sp.csr_matrix | None = None  # built on first use (column_map)
         self._shape_cache: tuple | None = None  # (core, kappa, inst, residuals, rotations), see _shape_terms
 
@@ -1105,6 +1113,16 @@ class Problem:
             rows.append(np.broadcast_to(rr[:, :, None], vv.shape).ravel())
             cols_out.append(np.broadcast_to(cc[:, None, :], vv.shape).ravel())
             vals.append(vv.ravel())
+
+    @property
+    def point_blocks(self) -> tuple[int, int]:
+        """(number, size) of the per-point unknown blocks at the end of the columns:
+        the correspondences, 2 each, when active."""
+        return self.layout.n_point_blocks, 2
+
+    def clip_step(self, delta: np.ndarray) -> np.ndarray:
+        """:meth:`clip_correspondence_step` at this problem's ``max_uv_step``."""
+        return self.clip_correspondence_step(delta, self.max_uv_step)
 
     def clip_correspondence_step(self, delta: np.ndarray, max_uv: float) -> np.ndarray:
         """Scale each point's (du, dv) down to norm <= max_uv (patch-parameter units).

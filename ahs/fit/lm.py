@@ -66,7 +66,7 @@ import contextlib
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.linalg as sla
@@ -75,7 +75,8 @@ import scipy.sparse.linalg as spla
 
 from ahs.progress import print_progress
 
-__all__ = ["LMConfig", "LMResult", "column_norms2", "gram", "levenberg_marquardt", "solve_damped", "solve_damped_operator"]
+__all__ = ["LMConfig", "LMResult", "LeastSquaresProblem", "column_norms2", "gram", "levenberg_marquardt",
+           "minimise", "solve_damped", "solve_damped_operator"]
 
 
 @dataclass(frozen=True)
@@ -558,6 +559,7 @@ def levenberg_marquardt(
     retract: Callable[[Any, np.ndarray], Any],
     state: Any,
     config: LMConfig = LMConfig(),
+    *,
     n_point_blocks: int = 0,
     block: int = 2,
     callback: Callable[[dict], None] | None = print_progress,
@@ -598,6 +600,8 @@ def levenberg_marquardt(
 
     Returns:
         :class:`LMResult`.
+
+    The fitters call :func:`minimise` with a :class:`LeastSquaresProblem` instead.
     """
     t0 = time.perf_counter()
     tim = {"evaluate": 0.0, "solve": 0.0, "post_step": 0.0}
@@ -726,3 +730,57 @@ def levenberg_marquardt(
             break
     tim["total"] = time.perf_counter() - t0
     return LMResult(state, E, dict(ev.get("terms", {})), it, n_acc, reason, history, tim)
+
+
+@runtime_checkable
+class LeastSquaresProblem(Protocol):
+    """What :func:`minimise` needs of a problem: the residuals and the retraction.
+
+    ``evaluate(state, jacobian)`` returns the dict :func:`levenberg_marquardt`
+    describes; ``retract(state, delta)`` the moved state.  Optional, read when present
+    (a problem without them gets the plain solver):
+
+    - ``point_blocks`` -> ``(n, block)``: the last ``n * block`` columns are per-point
+      unknowns, eliminated by the Schur complement (the lifted correspondences);
+    - ``precond_blocks()``: the CG preconditioner's blocks (:class:`BlockPreconditioner`);
+    - ``clip_step(delta)``: a trust region on parts of the step.
+
+    Both fitters' problems (:class:`ahs.fit.energy.Problem`,
+    :class:`ahs.fit.render_energy.RenderProblem`) implement it.
+    """
+
+    def evaluate(self, state: Any, jacobian: Any) -> dict: ...
+
+    def retract(self, state: Any, delta: np.ndarray) -> Any: ...
+
+
+def minimise(
+    problem: LeastSquaresProblem,
+    state: Any,
+    config: LMConfig = LMConfig(),
+    *,
+    callback: Callable[[dict], None] | None = print_progress,
+    iteration_offset: int = 0,
+    extra: dict | None = None,
+    post_step: Callable[[Any], Any] | None = None,
+    converged: Callable[[Any, Any], bool] | None = None,
+    evaluate: Callable[[Any, bool], dict] | None = None,
+) -> LMResult:
+    """Minimise ``problem``'s ``|r|^2`` from ``state`` by :func:`levenberg_marquardt`,
+    with the problem's own point blocks, preconditioner and step clipping.
+
+    Args:
+        problem: a :class:`LeastSquaresProblem`.
+        state: the start.
+        config, callback, iteration_offset, extra, post_step, converged: as
+            :func:`levenberg_marquardt`.
+        evaluate: replaces ``problem.evaluate`` (e.g. to choose how the Jacobian is
+            represented); None: the problem's.
+    """
+    n_pts, block = getattr(problem, "point_blocks", (0, 2))
+    pre = getattr(problem, "precond_blocks", None)
+    return levenberg_marquardt(
+        evaluate or problem.evaluate, problem.retract, state, config,
+        n_point_blocks=n_pts, block=block, callback=callback, iteration_offset=iteration_offset,
+        extra=extra, post_step=post_step, precond_blocks=pre() if pre is not None else None,
+        clip_step=getattr(problem, "clip_step", None), converged=converged)

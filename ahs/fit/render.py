@@ -2,7 +2,7 @@
 
 The energy is :mod:`ahs.fit.render_energy` (depth, points and silhouette terms plus the
 correspondence fitter's priors).  The optimiser is the project's sparse
-Levenberg-Marquardt (:func:`ahs.fit.lm.levenberg_marquardt`), because the residual
+Levenberg-Marquardt (:func:`ahs.fit.lm.minimise`), because the residual
 Jacobian is at hand: Dr.Jit gives each ray's derivative with respect to the vertices
 of the triangle it hit, and the chain through the tessellation W and the skinning is
 assembled in closed form.  Gauss-Newton steps converge in tens of iterations where
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from ahs.fit.data import keyframe_gaps
-from ahs.fit.lm import LMConfig, levenberg_marquardt
+from ahs.fit.lm import LMConfig, minimise
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
 from ahs.fit.types import JACOBIANS, FitData, FitOutcome, FitParams
 
@@ -172,8 +172,7 @@ class RenderFitter:
         def evaluate(st, jac):
             return prob.evaluate(st, mode if jac else False)
 
-        res = levenberg_marquardt(evaluate, prob.retract, state, lm_cfg, callback=self.callback,
-                                  extra={"stage": "render"})
+        res = minimise(prob, state, lm_cfg, callback=self.callback, extra={"stage": "render"}, evaluate=evaluate)
         t2 = time.perf_counter()
         ev = prob.evaluate(res.state, False)
         params = prob.params(res.state)

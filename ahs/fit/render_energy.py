@@ -502,7 +502,7 @@ class RenderProblem:
     """Render-and-compare residuals and their Jacobian over (core, kappa, theta).
 
     The same ``evaluate(state, jacobian) / retract(state, delta)`` interface as
-    :class:`ahs.fit.energy.Problem`, so :func:`ahs.fit.lm.levenberg_marquardt` runs it.
+    :class:`ahs.fit.energy.Problem`, so :func:`ahs.fit.lm.minimise` runs it (a :class:`ahs.fit.lm.LeastSquaresProblem`).
 
     Args:
         model: a HandModel.

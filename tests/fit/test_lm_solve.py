@@ -314,3 +314,60 @@ def test_the_blocked_gram_matrix_is_the_product(rng, shape, blocks):
     assert isinstance(S, sp.csr_matrix) and S.shape == (n, n)
     np.testing.assert_allclose(S.toarray(), (J.T @ J).toarray(), rtol=1e-12, atol=1e-12)
     assert not np.any(S.data == 0.0)  # zeros stored inside blocks are dropped
+
+
+def test_minimise_reads_the_problems_point_blocks_preconditioner_and_clip(rng):
+    """:func:`lm.minimise` on a :class:`lm.LeastSquaresProblem` is
+    :func:`lm.levenberg_marquardt` with the problem's own hooks: the same iterates, and
+    the hooks it declares are the ones used."""
+    from test_energy import _linear_toy
+
+    A, b, point_rows = _linear_toy(rng)
+    used = {"clip": 0, "pre": 0}
+
+    class Toy:
+        point_blocks = (len(point_rows), 2)
+
+        def evaluate(self, x, jac):
+            out = {"r": A @ x - b}
+            if jac:
+                out["J"], out["point_rows"] = A, point_rows
+            return out
+
+        def retract(self, x, d):
+            return x + d
+
+        def precond_blocks(self):
+            used["pre"] += 1
+            return None
+
+        def clip_step(self, d):
+            used["clip"] += 1
+            return 0.5 * d  # a trust region that halves every step
+
+    toy = Toy()
+    assert isinstance(toy, lm.LeastSquaresProblem)
+    cfg = lm.LMConfig(max_iterations=8, ftol=0.0)
+    got = lm.minimise(toy, np.zeros(A.shape[1]), cfg, callback=None)
+    want = lm.levenberg_marquardt(toy.evaluate, toy.retract, np.zeros(A.shape[1]), cfg, n_point_blocks=len(point_rows),
+                                  clip_step=toy.clip_step, callback=None)
+    np.testing.assert_array_equal(got.state, want.state)
+    assert used["pre"] == 1 and used["clip"] == 2 * got.iterations
+    plain = lm.minimise(type("Plain", (), {"evaluate": Toy.evaluate, "retract": Toy.retract})(),
+                        np.zeros(A.shape[1]), cfg, callback=None)
+    assert plain.energy < got.energy  # no clipping: full steps, further in as many iterations
+
+
+def test_both_fitters_problems_are_least_squares_problems(hand, rng):
+    prob, st = small_problem(hand, rng)
+    assert isinstance(prob, lm.LeastSquaresProblem)
+    d = np.zeros(prob.layout.n)
+    d[prob.layout.offsets["corr"]:] = 5.0
+    assert np.abs(prob.clip_step(d)).max() == 5.0  # no trust region by default
+    clipped = en.Problem(hand, prob.points, prob.normals, prob.point_frame, prob.F, prob.cfg, max_uv_step=0.1)
+    assert np.linalg.norm(clipped.clip_step(d)[prob.layout.offsets["corr"]:].reshape(-1, 2), axis=1).max() \
+        == pytest.approx(0.1)
+    assert prob.point_blocks == (prob.layout.n_point_blocks, 2)
+    from ahs.fit.render_energy import RenderProblem
+
+    assert issubclass(RenderProblem, lm.LeastSquaresProblem)
