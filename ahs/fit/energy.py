@@ -172,7 +172,9 @@ scale      sqrt(lambda_scale) (kappa - 1), the supplement's 1000 for every entry
            this one (fitted 0.95-1.03 for true 0.96-1.15), and what lengthens its bones
            is still open.
 
-All term functions are pure; :class:`Problem` assembles them into one sparse J.
+The priors (prior, motion, scale) are pure terms of :mod:`ahs.fit.priors`; the data,
+normal, silhouette, ARAP, skeleton and L2 rows are evaluated by :class:`Problem`, which
+assembles every term into one sparse J.
 The Jacobians are checked against central differences in tests/fit/test_energy.py.
 """
 
@@ -187,10 +189,10 @@ import scipy.sparse as sp
 
 from ahs.fit import arap
 from ahs.fit.joints import JointRegressor, build_regressor, rest_joints
+from ahs.fit.priors import motion_term, pose_prior_term, scale_term
 from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
-from ahs.model.pose_prior import limit_residuals, prior_residuals
 from ahs.imaging.camera import project, project_jacobian
 from ahs.model.shape import digit_of_bone
 
@@ -861,44 +863,18 @@ class Problem:
 
         self._shape_terms(state, jacobian, rotations, rs, coos, rot_out)
 
-        # Pose prior and limits.
-        sp_p, sp_l = np.sqrt(cfg.lambda_prior), np.sqrt(cfg.limits_weight)
-        parts, row = [], 0
-        for f in range(self.F):
-            for w_, fn in ((sp_p, prior_residuals), (sp_l, limit_residuals)):
-                r, Jp = fn(em.limits, state.theta[f])
-                parts.append(w_ * r)
-                if jacobian:
-                    tc = self._col("theta", np.arange(self.P), f)
-                    if tc is not None:
-                        Jp = Jp.tocoo()
-                        coos["prior"].add(row + Jp.row, tc[Jp.col], w_ * Jp.data)
-                row += len(r)
-        rs["prior"] = np.concatenate(parts)
-
-        # Motion.
-        smo = np.sqrt(cfg.lambda_motion) * self.motion_units
-        parts = []
-        for f in range(1, self.F):
-            sg = smo / self.frame_gaps[f - 1]
-            parts.append(sg * (state.theta[f] - state.theta[f - 1]))
-            if jacobian:
-                rr = (f - 1) * self.P + np.arange(self.P)
-                c1 = self._col("theta", np.arange(self.P), f)
-                c0 = self._col("theta", np.arange(self.P), f - 1)
-                if c1 is not None:
-                    coos["motion"].add(rr, c1, sg)
-                    coos["motion"].add(rr, c0, -sg)
-        rs["motion"] = np.concatenate(parts) if parts else np.zeros(0)
-
-        # Scale.
-        Wk = self.scale_root
-        rs["scale"] = Wk @ (state.kappa - 1.0)
-        if jacobian:
-            kc = self._col("kappa", np.arange(self.S))
-            if kc is not None:
-                rr, cc = np.nonzero(Wk)
-                coos["scale"].add(rr, kc[cc], Wk[rr, cc])
+        # The priors (ahs.fit.priors): pure terms over theta (frame-major) and kappa.
+        th_cols = self._col("theta", np.arange(self.F * self.P))
+        k_cols = self._col("kappa", np.arange(self.S))
+        for name, (r, Jt), cols in (
+            ("prior", pose_prior_term(em.limits, state.theta, cfg.lambda_prior, cfg.limits_weight), th_cols),
+            ("motion", motion_term(state.theta, self.motion_units, self.frame_gaps, cfg.lambda_motion), th_cols),
+            ("scale", scale_term(state.kappa, self.scale_root), k_cols),
+        ):
+            rs[name] = r
+            if jacobian and cols is not None and Jt.nnz:
+                Jt = Jt.tocoo()
+                coos[name].add(Jt.row, cols[Jt.col], Jt.data)
 
         # Stack.
         term_rows, o = {}, 0
