@@ -70,6 +70,7 @@ from ahs.config import from_dict, to_dict
 from ahs.fit import forked
 from ahs.fit.types import FitData, FitParams, FrameData
 from ahs.model import kinematics as kin
+from ahs.model.nearest import SurfaceDistance
 
 __all__ = ["InitConfig", "initialise", "rigid_icp", "frame_axes", "rotation_angle", "finger_pose"]
 
@@ -194,7 +195,7 @@ class _Template:
     N: np.ndarray  # (P, 3) outward unit normals
     F: np.ndarray  # (T, 3) triangles
     tree: cKDTree
-    aabb: Any
+    aabb: SurfaceDistance
     rigid: np.ndarray  # (P,) skinning weight of the palm bones (wrist, metacarpals)
     S_render: np.ndarray  # coarser surface for the silhouette renders
     F_render: np.ndarray
@@ -212,15 +213,12 @@ def finger_pose(model: Any, flex: float) -> np.ndarray:
 
 def _template(model: Any, kappa: np.ndarray, level: int, render_level: int = 1,
               flex: float = 0.0) -> _Template:
-    import igl
-
     Vc = model.pose(finger_pose(model, flex), kappa).points if flex else model.rest_vertices(kappa).points
     tess = model.tessellation(level)
     S = np.ascontiguousarray(tess.positions(Vc), dtype=np.float64)
     N = tess.normals(Vc)
     F = np.ascontiguousarray(tess.triangles, dtype=np.int64)
-    aabb = igl.AABB()
-    aabb.init(S, F)
+    aabb = SurfaceDistance(S, F)
     names = model.template.bone_names
     palm = [b for b, n in enumerate(names) if n.startswith(("wrist", "metacarpal"))]
     w = np.asarray(model.template.weights)
@@ -235,8 +233,7 @@ def _template(model: Any, kappa: np.ndarray, level: int, render_level: int = 1,
 
 def _point_surface_distance(tpl: _Template, Q: np.ndarray) -> np.ndarray:
     """Distances (m) from rest-frame points to the template surface (exact, AABB)."""
-    sq = tpl.aabb.squared_distance(tpl.S, tpl.F, np.ascontiguousarray(Q, dtype=np.float64))[0]
-    return np.sqrt(np.maximum(np.asarray(sq), 0.0))
+    return tpl.aabb(Q)
 
 
 # -- rigid ICP ---------------------------------------------------------------------------------

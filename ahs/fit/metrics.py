@@ -37,6 +37,7 @@ from scipy import ndimage
 
 from ahs.errors import InputError
 from ahs.fit.types import FitData, FitParams
+from ahs.model.nearest import point_surface_distance
 
 __all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_overflow", "silhouette_distance", "gt_metrics",
            "surface_distances", "similarity_align", "align_rest", "rest_errors", "HandFrame", "bone_errors",
@@ -66,18 +67,6 @@ def _mesh(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
         raise ValueError(f"a surface is (V (n, 3), F (m, 3)); got {V.shape}, {F.shape}")
     return V, F
-
-
-def point_surface_distance(points: npt.ArrayLike, surface: Mesh) -> np.ndarray:
-    """Distance (m) from each point (N, 3) to the closest point of a triangle mesh."""
-    import igl
-
-    P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    if len(P) == 0:
-        return np.zeros(0)
-    V, F = _mesh(surface)
-    sq = igl.point_mesh_squared_distance(P, V, F)[0]
-    return np.sqrt(np.maximum(np.asarray(sq, dtype=np.float64), 0.0))
 
 
 def _check_frames(surfaces: Seq[Mesh], data: FitData) -> None:

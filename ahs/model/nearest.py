@@ -10,7 +10,12 @@ triangle of a point is then searched among the triangles incident to its ``k``
 nearest vertices, with the exact point-triangle distance (Ericson, "Real-Time
 Collision Detection", 2005, sec. 5.1.5).
 
-This is exact whenever the closest triangle touches one of those ``k`` vertices,
+For evaluation, where exactness matters more than a rebuild, :class:`SurfaceDistance`
+(an AABB tree built once, for a mesh queried many times) and
+:func:`point_surface_distance` (one query) give the exact distance with libigl; the
+metrics and the initialisation's template scoring use them.
+
+The k-d tree search is exact whenever the closest triangle touches one of those ``k`` vertices,
 which holds for points near a fine, even tessellation (the closest point of a
 triangle whose corners are all farther than the point's ``k`` nearest vertices lies
 in its interior, far from every corner).  Callers refine on the limit surface
@@ -27,7 +32,8 @@ import weakref
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["vertex_triangles", "closest_point_triangles", "closest_on_mesh"]
+__all__ = ["vertex_triangles", "closest_point_triangles", "closest_on_mesh", "SurfaceDistance",
+           "point_surface_distance"]
 
 _ADJ: "weakref.WeakKeyDictionary[object, np.ndarray]" = weakref.WeakKeyDictionary()
 
@@ -158,3 +164,48 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, triangles: np.ndarray, k:
     best = np.argmax(d2 <= dmin * (1.0 + 1e-11) + 1e-300, axis=1)
     rows = np.arange(len(P))
     return cand[rows, best], bary[rows, best], d2[rows, best]
+
+
+def _mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    V = np.ascontiguousarray(np.asarray(V, dtype=np.float64))
+    F = np.ascontiguousarray(np.asarray(F, dtype=np.int64))
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError(f"a surface is (V (n, 3), F (m, 3)); got {V.shape}, {F.shape}")
+    return V, F
+
+
+class SurfaceDistance:
+    """Exact distance from points to one triangle mesh, its AABB tree built once
+    (libigl ``AABB``).
+
+    Args:
+        V: (n, 3) vertices, metres; F: (m, 3) triangles.
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray) -> None:
+        import igl
+
+        self.V, self.F = _mesh(V, F)
+        self._tree = igl.AABB()
+        self._tree.init(self.V, self.F)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """(N,) distances (m) from points (N, 3) to the mesh."""
+        P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        if len(P) == 0:
+            return np.zeros(0)
+        sq = self._tree.squared_distance(self.V, self.F, P)[0]
+        return np.sqrt(np.maximum(np.asarray(sq, dtype=np.float64), 0.0))
+
+
+def point_surface_distance(points: np.ndarray, surface: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Exact distance (m) from each point (N, 3) to the closest point of a triangle
+    mesh ``surface = (V (n, 3), F (m, 3))``, for one query (no tree kept)."""
+    import igl
+
+    P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    if len(P) == 0:
+        return np.zeros(0)
+    V, F = _mesh(*surface)
+    sq = igl.point_mesh_squared_distance(P, V, F)[0]
+    return np.sqrt(np.maximum(np.asarray(sq, dtype=np.float64), 0.0))

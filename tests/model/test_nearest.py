@@ -103,3 +103,18 @@ def test_ties_go_to_the_same_triangle_whatever_the_rounding(rng):
         picks.add(int(ti[0]))
         assert d2[0] == pytest.approx(0.09)
     assert len(picks) == 1
+
+
+def test_exact_distances_agree_with_the_closest_points_and_each_other(rng):
+    """The evaluation's exact distances (a kept AABB tree and a one-shot query) against
+    the brute-force closest points of a small mesh."""
+    V = rng.normal(size=(30, 3))
+    F = np.array([rng.choice(30, 3, replace=False) for _ in range(40)])
+    P = rng.normal(size=(200, 3)) * 1.5
+    best = np.sqrt(_brute(P, V, F))
+    tree = nearest.SurfaceDistance(V, F)
+    np.testing.assert_allclose(tree(P), best, atol=1e-12)
+    np.testing.assert_allclose(nearest.point_surface_distance(P, (V, F)), best, atol=1e-12)
+    assert tree(np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(ValueError, match="a surface is"):
+        nearest.SurfaceDistance(V[:, :2], F)
