@@ -157,12 +157,12 @@ scale      sqrt(lambda_scale) (kappa - 1), the supplement's 1000 for every entry
            error stayed -0.81 mm).  What the core cannot carry is the skeleton: the
            joints are a function of ``kappa`` alone, so a narrower core palm leaves the
            fingers turning about the template's knuckles, which the bent frames see.
-           So the palm width is now in the kinematic shape (``kappa[-1]``, joints
+           So the palm width is in the kinematic shape (``kappa[-1]``, joints
            moving with it as :func:`ahs.model.shape.apply_shape` moves them, see
            :mod:`ahs.model.kinematics`), with its own prior weight
-           (``lambda_palm_width``).  Measured on the training subjects 100-105 (15
-           frames, 500 points, correspondence fits), pinned at 1 (weight 1e8) against
-           free (500; 150 gave the same to 0.01 mm): template simulator rest model
+           (``lambda_palm_width``; held at 1 by default, see there).  Measured on the
+           training subjects 100-105 (15 frames, 500 points, correspondence fits),
+           held at 1 (weight 1e8) against free (500; 150 gave the same to 0.01 mm): template simulator rest model
            0.405 -> 0.331 mm (subject 100, p = 1.062: 0.49 -> 0.23 mm, fitted w 1.065;
            104, p = 0.940: 0.45 -> 0.36 mm, w 0.955), bone MAE 0.84 -> 0.84 mm, posed
            0.76 -> 0.73 mm; reference simulator rest 0.78 -> 0.79 mm, bone MAE 1.70 ->
@@ -279,9 +279,20 @@ class EnergyConfig:
             against 0.53 / 0.65 mm with the supplement's single weight, so it stays None.
         lambda_palm_width: weight of ``(w - 1)^2``, the palm width's pull to the
             template's (``w`` = ``kappa[-1]``, :mod:`ahs.model.kinematics`; not in the
-            supplement, whose skeleton cannot widen).  500 is a Gaussian prior of sd
-            4.5 %, the spread of adult hand breadth over hand length
-            (:mod:`ahs.model.subjects`); None = lambda_scale.
+            supplement, whose skeleton cannot widen); None = lambda_scale.  1e6 (sd
+            0.1 %) holds it at the template's: the supplement's model, the default,
+            because freeing it did not pay on held-out subjects.  500 frees it (a
+            Gaussian prior of sd 4.5 %, the spread of adult hand breadth over hand
+            length, :mod:`ahs.model.subjects`).  Measured with 500 against held at 1,
+            training subjects 100-105 (correspondence fits; see "scale" in the module
+            docstring): template simulator rest model 0.405 -> 0.331 mm, reference
+            bone MAE 1.70 -> 1.75 mm.  The personalisation study's 12 held-out
+            subjects with 500 (15 frames, 500 points), against the README's figures
+            (held at 1): template simulator, ``both``: rest 0.34 -> 0.31 mm but 3 of 12
+            subjects worse than the best-scaled template (1 of 12 before), bone MAE
+            0.62 -> 0.64 mm; correspondence: rest 0.41 -> 0.34 mm; reference simulator,
+            ``both``: rest 0.60 -> 0.64 mm, bone MAE 1.50 (+0.15) -> 1.52 (+0.32) mm;
+            correspondence: rest 0.70 -> 0.74 mm, bone 1.60 -> 1.65 mm.
         scale_digit_share: ``rho`` in [0, 1): the share of each phalanx's prior variance
             that the bones of one digit have in common (:func:`scale_prior_root`).  0 is
             the supplement's independent prior on every bone scale.  Hands vary more in
@@ -317,7 +328,7 @@ class EnergyConfig:
     m2d_sigma_px: float = 0.0
     m2d_occupied_m: float = 0.02
     lambda_global_scale: float | None = None
-    lambda_palm_width: float | None = 500.0
+    lambda_palm_width: float | None = 1e6
     lambda_motion: float = 300.0
     lambda_scale: float = 1000.0
     scale_digit_share: float = 0.0
