@@ -4,8 +4,7 @@ Weights are the supplement's (``supplementary-user-specific-hand-modeling.md``, 
 sigma_x 0.3, lambda_norm 0.1, lambda_core 3, lambda_inst 2.5, lambda_skeleton 0.5,
 lambda_L2 0.05 (200 here: see "L2" below), lambda_prior 10 (1 for the Gaussian part
 here: see "prior" below), lambda_motion 300,
-lambda_scale 1000 (kept for the global scale; the bone scales get the anthropometric
-prior, 656 with a digit-shared part: see "scale" below).  All of them,
+lambda_scale 1000.  All of them,
 the robust kernel and the length unit live in the frozen :class:`EnergyConfig`.
 
 Convention
@@ -119,22 +118,28 @@ motion     sqrt(lambda_motion) U (theta_f - theta_{f-1}) / g_f, f >= 1, U = 1 fo
            meaning for sequences of sparse keyframes (the real SR305 sequence keeps
            every 20th frame) instead of pinning far-apart poses together.
 scale      W (kappa - 1) (:func:`scale_prior_root`), a Gaussian prior about the
-           template.  The supplement has sqrt(lambda_scale) (kappa - 1) with 1000 for
-           every entry: with the data in units of sigma_x a prior of sd 3.2 % per bone
-           scale, independent.  Here the global scale keeps the 1000
-           (``lambda_global_scale``), and the bone scales get the variation of adult
-           hands that :mod:`ahs.model.subjects` documents (Manning et al. 1998 and
-           Bodyspace): a digit-shared sd of 3 % and a per-bone sd of 2.5 %, so
-           lambda_scale = 1 / (0.03^2 + 0.025^2) = 656 and ``scale_digit_share`` =
-           0.03^2 / (0.03^2 + 0.025^2) = 0.59 (a measured departure).  On the training
-           subjects 100-105 (15 frames, 500 points, correspondence fits), the
-           supplement's prior against this one: template simulator bone MAE 0.84 ->
-           0.70 mm, rest model 0.404 -> 0.407 mm, 4 -> 3 of 6 worse than the
-           best-scaled template, posed 0.76 -> 0.79 mm; reference simulator bone MAE
-           1.70 -> 1.70 mm, rest 0.78 -> 0.76 mm, posed 1.52 -> 1.51 mm.  Looser (300,
-           the same share): template bone MAE 0.65 mm but rest 0.43 mm and posed 0.82
-           mm; reference 1.64 / 0.74 mm.  What follows was measured with the
-           supplement's prior.
+           template: by default the supplement's sqrt(lambda_scale) (kappa - 1), 1000
+           for every entry (with the data in units of sigma_x a prior of sd 3.2 % per
+           bone scale, independent).  Tried: the variation of adult hands that
+           :mod:`ahs.model.subjects` documents (a digit-shared sd of 3 % and a per-bone
+           sd of 2.5 %: lambda_scale = 1 / (0.03^2 + 0.025^2) = 656,
+           ``scale_digit_share`` 0.59, the global scale at 1000).  Started at the truth
+           of template-simulator training subject 101 on noise-free data, the
+           supplement's prior shortened the ring and little fingers by 2.3 and 2.1 mm
+           (their bones 5-7 % long; the silhouette and normal terms were not the cause).
+           On the training subjects 100-105 (15 frames, 500 points, correspondence),
+           supplement -> population prior: template simulator bone MAE 0.84 -> 0.70
+           mm, rest 0.404 -> 0.407 mm, posed 0.76 -> 0.79 mm; reference bone MAE 1.70
+           -> 1.70 mm, rest 0.78 -> 0.76 mm.  On the personalisation study's 12
+           held-out subjects, against the same study with the supplement's prior (both
+           run with the same code): template ``both`` bone MAE 0.63 -> 0.60 mm, 1 -> 2 of
+           12 worse than the best-scaled template, correspondence 0.63 -> 0.59 mm, rest
+           unchanged; reference ``both`` bone MAE 1.51 -> 1.54 mm (signed +0.13 ->
+           +0.21), rest 0.60 -> 0.61 mm, correspondence 0 -> 1 of 12 worse than the
+           best-scaled template.  The independent simulator, the one that stands
+           for real hands, did not gain, so the supplement's prior stays.  Looser (300,
+           share 0.59, training): template bone MAE 0.65 mm but rest 0.43 mm and posed
+           0.82 mm; reference 1.64 / 0.74 mm.
            Phalanges are seen only through how a finger bends, and the prior shrinks
            them towards the template's proportions (reference subject 101 with only its
            bone scales changed, 15 frames: the little finger's middle phalanx fitted
@@ -290,11 +295,9 @@ class EnergyConfig:
             this rule (0.02 m) 0.1-0.2 %.  0: the mask alone.
         lambda_global_scale: weight of ``(kappa_0 - 1)^2``, the global scale's pull to
             the template's size; None = lambda_scale (the supplement has one weight for
-            every entry of kappa).  1000, the supplement's, now that the bone scales
-            have their own prior (see "scale" in the module docstring).  Measured on
-            the training subjects: 100 for the global scale with 5000 for the bone
-            scales gave rest errors 0.56 / 0.83 mm against 0.53 / 0.65 mm with the
-            supplement's single weight.
+            every entry of kappa).  Measured on the training subjects: 100 for the
+            global scale with 5000 for the bone scales gave rest errors 0.56 / 0.83 mm
+            against 0.53 / 0.65 mm with the supplement's single weight, so it stays None.
         lambda_palm_width: weight of ``(w - 1)^2``, the palm width's pull to the
             template's (``w`` = ``kappa[-1]``, :mod:`ahs.model.kinematics`; not in the
             supplement, whose skeleton cannot widen); None = lambda_scale.  1e6 (sd
@@ -305,12 +308,12 @@ class EnergyConfig:
             training subjects 100-105 (correspondence fits; see "scale" in the module
             docstring): template simulator rest model 0.405 -> 0.331 mm, reference
             bone MAE 1.70 -> 1.75 mm.  The personalisation study's 12 held-out
-            subjects with 500 (15 frames, 500 points), against the README's figures
-            (held at 1): template simulator, ``both``: rest 0.34 -> 0.31 mm but 3 of 12
-            subjects worse than the best-scaled template (1 of 12 before), bone MAE
-            0.62 -> 0.64 mm; correspondence: rest 0.41 -> 0.34 mm; reference simulator,
-            ``both``: rest 0.60 -> 0.64 mm, bone MAE 1.50 (+0.15) -> 1.52 (+0.32) mm;
-            correspondence: rest 0.70 -> 0.74 mm, bone 1.60 -> 1.65 mm.
+            subjects (15 frames, 500 points), held at 1 -> 500, the same code
+            otherwise: template simulator, ``both``: rest 0.34 -> 0.31 mm but 1 -> 3 of
+            12 subjects worse than the best-scaled template, bone MAE 0.63 -> 0.64 mm;
+            correspondence: rest 0.41 -> 0.34 mm; reference simulator, ``both``: rest
+            0.60 -> 0.64 mm, bone MAE 1.51 (+0.13) -> 1.52 (+0.32) mm; correspondence:
+            rest 0.70 -> 0.74 mm, bone 1.61 -> 1.65 mm.
         scale_digit_share: ``rho`` in [0, 1): the share of each phalanx's prior variance
             that the bones of one digit have in common (:func:`scale_prior_root`).  0 is
             the supplement's independent prior on every bone scale.  Hands vary more in
@@ -318,11 +321,10 @@ class EnergyConfig:
             phalanges (the template simulator's anthropometric subjects: a digit-shared
             sd of 3 % and a per-bone sd of 2.5 %, ``rho`` = 0.59); with ``rho`` > 0 the
             prior lets a digit's length follow the data while still holding its
-            phalanges' proportions, which only the finger's bending shows.  0.59 with
-            lambda_scale 656 is the default (see "scale" in the module docstring).
-            With the supplement's lambda_scale 1000 it was not: measured on the
-            training subjects (seeds 100-105, 15 frames, 500 points, correspondence
-            fits) at 0.59 against 0, template simulator: rest
+            phalanges' proportions, which only the finger's bending shows.  An option,
+            not the default (with lambda_scale 656 too, see "scale" in the module
+            docstring): measured on the training subjects (seeds 100-105, 15 frames,
+            500 points, correspondence fits) at 0.59 against 0, template simulator: rest
             model 0.405 -> 0.397 mm, bone MAE 0.84 -> 0.74 mm, 4 -> 3 of 6 worse than the
             best-scaled template; reference simulator: rest 0.783 -> 0.777 mm, bone MAE
             1.70 -> 1.74 mm, the little finger +3.2 -> +3.5 mm.  The reference subjects'
@@ -347,11 +349,11 @@ class EnergyConfig:
     m2d_dilate_px: int = 2
     m2d_sigma_px: float = 0.0
     m2d_occupied_m: float = 0.02
-    lambda_global_scale: float | None = 1000.0
+    lambda_global_scale: float | None = None
     lambda_palm_width: float | None = 1e6
     lambda_motion: float = 300.0
-    lambda_scale: float = 656.0
-    scale_digit_share: float = 0.59
+    lambda_scale: float = 1000.0
+    scale_digit_share: float = 0.0
     length_unit: float = 100.0
 
     def __post_init__(self) -> None:
