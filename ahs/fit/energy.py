@@ -193,9 +193,10 @@ scale      W (kappa - 1) (:func:`scale_prior_root`), a Gaussian prior about the
            this one (fitted 0.95-1.03 for true 0.96-1.15), and what lengthens its bones
            is still open.
 
-The priors (prior, motion, scale) are pure terms of :mod:`ahs.fit.priors`; the data,
-normal, silhouette, ARAP, skeleton and L2 rows are evaluated by :class:`Problem`, which
-assembles every term into one sparse J.
+The priors (prior, motion, scale, skeleton, L2) are pure terms of :mod:`ahs.fit.priors`
+and the ARAP residuals pure functions of :mod:`ahs.fit.arap`; the data, normal and
+silhouette rows are evaluated per frame by :class:`Problem`, which assembles every
+term into one sparse J (:meth:`Problem._place` puts a term's blocks in its columns).
 The Jacobians are checked against central differences in tests/fit/test_energy.py.
 """
 
@@ -210,7 +211,7 @@ import scipy.sparse as sp
 
 from ahs.fit import arap
 from ahs.fit.joints import JointRegressor, build_regressor, rest_joints
-from ahs.fit.priors import motion_term, pose_prior_term, scale_term
+from ahs.fit.priors import core_l2_term, instance_l2_term, motion_term, pose_prior_term, scale_term, skeleton_term
 from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
@@ -1195,6 +1196,19 @@ class Problem:
                                          for f in range(self.F)]))
         return BlockPreconditioner(sparse=sparse, dense=tuple(dense))
 
+    def _place(self, co: _Coo, blocks: dict[str, Any], row_offset: int = 0) -> None:
+        """A pure term's Jacobian blocks (block name -> matrix over that block's own
+        columns, all frames of a per-frame block) into ``co``, where the layout has them."""
+        for block, Jm in blocks.items():
+            if block not in self.layout.offsets:
+                continue
+            if isinstance(Jm, np.ndarray):  # dense: every entry, as the sparse pattern is fixed
+                rows, cols = np.indices(Jm.shape)
+                co.add(row_offset + rows.ravel(), self._col(block, cols.ravel()), Jm.ravel())
+            else:
+                Jm = sp.coo_matrix(Jm)
+                co.add(row_offset + Jm.row, self._col(block, Jm.col), Jm.data)
+
     def _add_sparse(self, co: _Coo, Jm: sp.spmatrix, block: str, frame: int = 0, row_offset: int = 0) -> None:
         cols = self._col(block, np.arange(Jm.shape[1]), frame)
         if cols is None:
@@ -1276,46 +1290,23 @@ class Problem:
             rot_out["inst"] = Ri_all
         rs["instance"] = np.concatenate(r_inst) if r_inst else np.zeros(0)
 
-        # Skeleton.
-        ss = np.sqrt(cfg.lambda_skeleton) * L
-        A = em.regressor.A
+        # Skeleton and L2 (ahs.fit.priors).
         Jpts, dJ = rest_joints(em.skeleton, state.kappa, em.regressor.leaves, jacobian=True)
-        rs["skeleton"] = ss * (Jpts - A @ state.core).ravel()
+        rs["skeleton"], blocks = skeleton_term(Jpts, dJ, em.regressor.A, state.core,
+                                               np.sqrt(cfg.lambda_skeleton) * L)
         if jacobian:
-            nj = len(Jpts)
-            kc = self._col("kappa", np.arange(self.S))
-            if kc is not None:
-                coos["skeleton"].add((3 * np.arange(nj)[:, None] + e3)[:, :, None], kc[None, None, :], ss * dJ)
-            cc = self._col("core", np.arange(3 * M))
-            if cc is not None:
-                Ak = sp.kron(A, sp.identity(3), format="coo")
-                coos["skeleton"].add(Ak.row, cc[Ak.col], -ss * Ak.data)
-
-        # L2: instance offsets and core deviation.
-        sl2 = np.sqrt(cfg.lambda_l2) * L
-        parts = []
-        row = 0
-        eye3M = np.arange(3 * M)
+            self._place(coos["skeleton"], blocks)
+        parts, row = [], 0
         if self.use_instances:
-            for f in range(self.F):
-                parts.append(sl2 * (state.inst[f] - state.core).ravel())
-                if jacobian:
-                    c1 = self._col("inst", eye3M, f)
-                    c2 = self._col("core", eye3M)
-                    if c1 is not None:
-                        coos["l2"].add(row + eye3M, c1, sl2)
-                    if c2 is not None:
-                        coos["l2"].add(row + eye3M, c2, -sl2)
-                row += 3 * M
-        slc = np.sqrt(cfg.core_l2_weight) * L
-        parts.append(slc * (state.core - T.points).ravel())
+            r, blocks = instance_l2_term(state.inst, state.core, np.sqrt(cfg.lambda_l2) * L)
+            parts.append(r)
+            if jacobian:
+                self._place(coos["l2"], blocks)
+            row = len(r)
+        r, blocks = core_l2_term(state.core, T.points, T.d_kappa, np.sqrt(cfg.core_l2_weight) * L)
+        parts.append(r)
         if jacobian:
-            c2 = self._col("core", eye3M)
-            if c2 is not None:
-                coos["l2"].add(row + eye3M, c2, slc)
-            kc = self._col("kappa", np.arange(self.S))
-            if kc is not None:
-                coos["l2"].add((row + eye3M)[:, None], kc[None, :], -slc * T.d_kappa.reshape(3 * M, self.S))
+            self._place(coos["l2"], blocks, row)
         rs["l2"] = np.concatenate(parts)
         if fixed:
             self._shape_cache = (state.core.copy(), state.kappa.copy(),

@@ -1,13 +1,17 @@
 """The pose and shape priors of the energy as pure terms: ``r, J = term(unknowns, ...)``.
 
 Taylor et al. CVPR 2014, supplement sec. 2: ``E_prior`` (a Gaussian pose prior and the
-joint limits), ``E_motion`` (temporal smoothness of the poses) and ``E_scale`` (the
-bone-length scales' pull to the template).  Each term is a function of its own unknowns
-only and returns its residuals, already multiplied by the square root of its weight
-(the convention of :mod:`ahs.fit.energy`: ``E_t = |r_t|^2``), and their Jacobian as a
-sparse matrix over those unknowns, in the order the unknowns are given: the poses
-``theta`` (F, P) frame-major (column ``f * P + j``), the shape ``kappa`` (S,).  A
-fitter places the columns in its own layout.  The weights, their units and the
+joint limits), ``E_motion`` (temporal smoothness of the poses), ``E_scale`` (the
+bone-length scales' pull to the template), ``E_skeleton`` (the joints against the core
+mesh) and ``E_L2`` (small instance offsets, a small core deviation).  Each term is a
+function of its own unknowns only and returns its residuals, already multiplied by the
+square root of its weight (the convention of :mod:`ahs.fit.energy`: ``E_t = |r_t|^2``),
+and their Jacobian over those unknowns, in the order the unknowns are given: the poses
+``theta`` (F, P) frame-major (column ``f * P + j``), the shape ``kappa`` (S,), a mesh
+(M, 3) by its flattened coordinates ``3 m + k``, the instance meshes (F, M, 3)
+frame-major.  A term of one block returns one matrix; a term of several returns a dict
+block name -> matrix.  A fitter places the columns in its own layout.  The ARAP terms
+are pure functions of :mod:`ahs.fit.arap`.  The weights, their units and the
 measurements behind them are documented with :class:`ahs.fit.energy.EnergyConfig`.
 
 Both fitters use these terms: the correspondence fit in :class:`ahs.fit.energy.Problem`,
@@ -22,7 +26,7 @@ import scipy.sparse as sp
 
 from ahs.model.pose_prior import PoseLimits, limit_residuals, prior_residuals
 
-__all__ = ["pose_prior_term", "motion_term", "scale_term"]
+__all__ = ["pose_prior_term", "motion_term", "scale_term", "skeleton_term", "core_l2_term", "instance_l2_term"]
 
 
 def pose_prior_term(limits: PoseLimits, theta: np.ndarray, lambda_prior: float,
@@ -103,3 +107,60 @@ def scale_term(kappa: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, sp.csr_
     """
     W = np.asarray(root, dtype=np.float64)
     return W @ (np.asarray(kappa, dtype=np.float64) - 1.0), sp.csr_matrix(W)
+
+
+def skeleton_term(joints: np.ndarray, d_joints: np.ndarray, regressor: sp.spmatrix, core: np.ndarray,
+                  weight: float) -> tuple[np.ndarray, dict[str, sp.spmatrix | np.ndarray]]:
+    """``E_skeleton``: ``weight (J(kappa) - A V_c)``, the user's rest joints against the
+    joints the sparse regressor ``A`` reads off the core (:mod:`ahs.fit.joints`).
+
+    Args:
+        joints: (J, 3) rest joints ``J(kappa)``; d_joints: (J, 3, S) their derivatives.
+        regressor: ``A`` (J, M).
+        core: (M, 3) core control mesh.
+        weight: ``sqrt(lambda_skeleton) L`` (residual length units per metre included).
+
+    Returns:
+        r (3J,), {"kappa": (3J, S) dense, "core": csr (3J, 3M)}.
+    """
+    A = sp.csr_matrix(regressor)
+    r = weight * (np.asarray(joints) - A @ np.asarray(core)).ravel()
+    return r, {"kappa": weight * np.asarray(d_joints).reshape(len(r), -1),
+               "core": -weight * sp.kron(A, sp.identity(3), format="csr")}
+
+
+def core_l2_term(core: np.ndarray, reference: np.ndarray, d_reference: np.ndarray,
+                 weight: float) -> tuple[np.ndarray, dict[str, sp.spmatrix | np.ndarray]]:
+    """The core half of ``E_L2``: ``weight (V_c - T(kappa))``, the core's deviation from
+    the template retargeted to kappa (which fixes ARAP's gauge).
+
+    Args:
+        core: (M, 3); reference: (M, 3) ``T(kappa)``; d_reference: (M, 3, S) its derivatives.
+        weight: ``sqrt(lambda_core_l2) L``.
+
+    Returns:
+        r (3M,), {"core": csr (3M, 3M) = weight I, "kappa": (3M, S) dense}.
+    """
+    n = np.asarray(core).size
+    r = weight * (np.asarray(core) - np.asarray(reference)).ravel()
+    return r, {"core": weight * sp.identity(n, format="csr"),
+               "kappa": -weight * np.asarray(d_reference).reshape(n, -1)}
+
+
+def instance_l2_term(inst: np.ndarray, core: np.ndarray,
+                     weight: float) -> tuple[np.ndarray, dict[str, sp.spmatrix]]:
+    """The instance half of ``E_L2``: ``weight (V_f - V_c)`` for every frame f.
+
+    Args:
+        inst: (F, M, 3) rest-pose instance meshes; core: (M, 3).
+        weight: ``sqrt(lambda_L2) L``.
+
+    Returns:
+        r (F * 3M,), {"inst": csr (F 3M, F 3M) = weight I, "core": csr (F 3M, 3M)}.
+    """
+    inst = np.asarray(inst, dtype=np.float64)
+    F, n = inst.shape[0], np.asarray(core).size
+    r = weight * (inst - np.asarray(core)[None]).ravel()
+    return r, {"inst": weight * sp.identity(F * n, format="csr"),
+               "core": -weight * sp.vstack([sp.identity(n, format="csr")] * F, format="csr")
+               if F else sp.csr_matrix((0, n))}

@@ -61,3 +61,38 @@ def test_scale_term_is_the_documented_gaussian(hand, rng):
     assert r @ r == pytest.approx((kappa - 1) @ (W.T @ W) @ (kappa - 1))
     np.testing.assert_allclose(J.toarray(), _fd(lambda k: scale_term(k, W)[0], kappa), atol=1e-6)
     assert scale_term(np.ones(em.n_shape), W)[0] @ np.ones(em.n_shape) == 0.0  # the template costs nothing
+
+
+def test_skeleton_and_l2_terms_match_differences(hand, rng):
+    """The shape terms' blocks against central differences of their residuals, through
+    the joints' and the retargeted template's own kappa derivatives."""
+    from ahs.fit.joints import rest_joints
+    from ahs.fit.priors import core_l2_term, instance_l2_term, skeleton_term
+    from ahs.model import kinematics as kin
+
+    em = en.EnergyModel.from_hand(hand)
+    kappa = 1.0 + 0.04 * rng.standard_normal(em.n_shape)
+    core = hand.template.vertices + 1e-3 * rng.standard_normal(hand.template.vertices.shape)
+    A, leaves = em.regressor.A, em.regressor.leaves
+
+    def skel(c, k):
+        J, dJ = rest_joints(em.skeleton, k, leaves, jacobian=True)
+        return skeleton_term(J, dJ, A, c, 7.0)
+
+    r, blocks = skel(core, kappa)
+    np.testing.assert_allclose(blocks["core"].toarray(), _fd(lambda c: skel(c, kappa)[0], core), atol=1e-6)
+    np.testing.assert_allclose(blocks["kappa"], _fd(lambda k: skel(core, k)[0], kappa), atol=1e-6)
+
+    def l2(c, k):
+        T = kin.retarget(em.skeleton, em.weights, em.template, k, jacobian=True)
+        return core_l2_term(c, T.points, T.d_kappa, 5.0)
+
+    r, blocks = l2(core, kappa)
+    np.testing.assert_allclose(blocks["core"].toarray(), _fd(lambda c: l2(c, kappa)[0], core), atol=1e-6)
+    np.testing.assert_allclose(blocks["kappa"], _fd(lambda k: l2(core, k)[0], kappa), atol=1e-6)
+
+    inst = core[None] + 1e-3 * rng.standard_normal((2,) + core.shape)
+    r, blocks = instance_l2_term(inst, core, 3.0)
+    np.testing.assert_allclose(r, 3.0 * (inst - core[None]).ravel())
+    np.testing.assert_allclose(blocks["inst"] @ inst.ravel() + blocks["core"] @ core.ravel(), r, atol=1e-15)
+    assert instance_l2_term(np.zeros((0,) + core.shape), core, 3.0)[1]["core"].shape == (0, core.size)
