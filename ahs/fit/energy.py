@@ -825,6 +825,18 @@ class Problem:
         self._column_map: sp.csr_matrix | None = None  # built on first use (column_map)
         self._shape_cache: tuple | None = None  # (core, kappa, inst, residuals, rotations), see _shape_terms
 
+    @classmethod
+    def priors_only(cls, model: Any, n_frames: int, config: EnergyConfig, active=BLOCKS,
+                    frame_gaps: np.ndarray | None = None) -> "Problem":
+        """The priors of the energy alone, over (core, kappa, theta) of ``n_frames``
+        frames: core ARAP, skeleton, core L2, pose prior and limits, motion, scale (the
+        pure terms of :mod:`ahs.fit.priors` and :mod:`ahs.fit.arap`), no data and no
+        instance meshes.  The render refinement stacks its own data rows on these
+        (:class:`ahs.fit.render_energy.RenderProblem`), so both fitters share one
+        implementation of every prior."""
+        return cls(model, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), n_frames, config,
+                   active=tuple(active), use_instances=False, frame_gaps=frame_gaps)
+
     # -- columns ------------------------------------------------------------ #
 
     def _col(self, block: str, local: np.ndarray, frame: int = 0) -> np.ndarray | None:

@@ -58,8 +58,8 @@ frame when this was tuned; it fits 500 by default now, as every study did, and t
 studies measured the refinement with 800 here), so the priors keep their supplement
 weights.
 
-Priors are the correspondence fitter's (:class:`ahs.fit.energy.Problem` with no data
-points): core ARAP against the retargeted template, skeleton, core L2, pose prior and
+Priors are the correspondence fitter's (:meth:`ahs.fit.energy.Problem.priors_only`, the
+pure terms of :mod:`ahs.fit.priors` and :mod:`ahs.fit.arap`): core ARAP against the retargeted template, skeleton, core L2, pose prior and
 joint limits, motion (keyframe-gap aware) and scale.  Per-frame instance meshes are
 held at the fitted rest-pose offsets ``V_f - V_c`` (posed, they follow the bones).
 
@@ -526,8 +526,7 @@ class RenderProblem:
         self.intr: Intrinsics = data.intrinsics
         self.F = data.n_frames
         self.L = cfg.priors.length_unit
-        self.prior = en.Problem(model, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), self.F,
-                                cfg.priors, active=tuple(active), use_instances=False, frame_gaps=frame_gaps)
+        self.prior = en.Problem.priors_only(model, self.F, cfg.priors, active, frame_gaps)
         self.layout = self.prior.layout
         self.tess = model.tessellation(cfg.level)
         self.W = sp.csr_matrix(self.tess.W)
