@@ -1143,16 +1143,13 @@ class Problem:
         return self.layout.n_point_blocks, 2
 
     def clip_step(self, delta: np.ndarray) -> np.ndarray:
-        """:meth:`clip_correspondence_step` at this problem's ``max_uv_step``."""
-        return self.clip_correspondence_step(delta, self.max_uv_step)
-
-    def clip_correspondence_step(self, delta: np.ndarray, max_uv: float) -> np.ndarray:
-        """Scale each point's (du, dv) down to norm <= max_uv (patch-parameter units).
+        """Scale each point's (du, dv) down to norm <= ``max_uv_step`` (patch-parameter units).
 
         The linear model of S(u) is only valid over a fraction of a patch; without this,
         points beyond the model's silhouette ask for huge tangential slides that spoil the
         whole step.  Other unknowns are left as solved.
         """
+        max_uv = self.max_uv_step
         if "corr" not in self.layout.offsets or not np.isfinite(max_uv):
             return delta
         o = self.layout.offsets["corr"]

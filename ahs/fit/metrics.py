@@ -37,6 +37,7 @@ from scipy import ndimage
 
 from ahs.errors import InputError
 from ahs.fit.types import FitData, FitParams
+from ahs.model.nearest import as_mesh as _mesh
 from ahs.model.nearest import point_surface_distance
 
 __all__ = ["true_params", "point_surface_distance", "e_d2m", "e_m2d", "silhouette_overflow", "silhouette_distance", "gt_metrics",
@@ -59,14 +60,6 @@ def true_params(model: Any, gt: dict[str, Any]) -> FitParams:
     theta = np.asarray([f["theta"] for f in gt["frames"]], dtype=np.float64)
     core = model.rest_vertices(kappa).points
     return FitParams(core, kappa, theta, np.zeros((len(theta),) + core.shape))
-
-
-def _mesh(m: Mesh) -> tuple[np.ndarray, np.ndarray]:
-    V = np.ascontiguousarray(np.asarray(m[0], dtype=np.float64))
-    F = np.ascontiguousarray(np.asarray(m[1], dtype=np.int64))
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
-        raise ValueError(f"a surface is (V (n, 3), F (m, 3)); got {V.shape}, {F.shape}")
-    return V, F
 
 
 def _check_frames(surfaces: Seq[Mesh], data: FitData) -> None:

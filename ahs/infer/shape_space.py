@@ -125,18 +125,14 @@ class ShapeSpace:
         """(B,) bone lengths for z (7,), mm; for z (n, 7): (n, B).
 
         One z: the rest skeleton's joints (:func:`ahs.model.kinematics.joint_positions`).
-        Many: bone b's rest vector is ``s l_b S_b(beta_b, w) e_y`` in its own frame
-        (rotations keep its norm), so ``L(z) = s l_b |beta_b e_y + (w - 1) X_b e_y|``
+        Many: bone b's length is the global scale times the norm of its rest vector
+        (:func:`ahs.model.kinematics.bone_vectors`; the chain's rotations keep norms),
         exactly, for all bones and samples at once (tests check it against the joints).
         """
         z = np.asarray(z, dtype=np.float64)
         if z.ndim == 2:
-            skel = self.model.skeleton
-            B = skel.n_bones
             K = np.asarray(self.fit.kappa)[None, :] * np.exp(z @ self.G.T)  # (n, 2 + B)
-            v = (K[:, B + 1, None, None] - 1.0) * skel.width_axes()[None, :, :, 1]  # (n, B, 3)
-            v[:, :, 1] += K[:, 1:B + 1]
-            return 1e3 * K[:, :1] * skel.lengths[None, :] * np.linalg.norm(v, axis=2)
+            return 1e3 * K[:, :1] * np.linalg.norm(kin.bone_vectors(self.model.skeleton, K), axis=2)
         h, t = kin.joint_positions(self.model.skeleton, kin.identity_pose(self.model.n_bones), self.kappa(z))
         return 1e3 * np.linalg.norm(t.points - h.points, axis=1)
 

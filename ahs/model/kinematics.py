@@ -81,6 +81,7 @@ __all__ = [
     "exp_map_derivatives",
     "bone_transforms",
     "joint_positions",
+    "bone_vectors",
     "pose_vertices",
     "skinning_transforms",
     "rest_chain",
@@ -545,6 +546,20 @@ def retarget(
     return Posed(pts, None, d_kappa, s * A[:, :, :3])
 
 
+def bone_vectors(skel: Skeleton, kappa: np.ndarray) -> np.ndarray:
+    """Each bone's rest vector from head to tail in its own frame, before the global
+    scale: ``S_b(beta_b, w) (0, l_b, 0)`` (metres).
+
+    ``kappa`` (..., n_shape) may carry leading axes; returns (..., B, 3).  The bone
+    lengths of the user are ``s |bone_vectors|`` (the chain's rotations keep norms).
+    """
+    kappa = np.asarray(kappa, dtype=np.float64)
+    B = skel.n_bones
+    v = (kappa[..., B + 1, None, None] - 1.0) * (skel.width_axes()[:, :, 1] * skel.lengths[:, None])
+    v[..., 1] += kappa[..., 1:B + 1] * skel.lengths
+    return v
+
+
 def joint_positions(
     skel: Skeleton, theta: np.ndarray, kappa: np.ndarray, jacobian: bool = False
 ) -> tuple[Posed, Posed]:
@@ -559,17 +574,14 @@ def joint_positions(
     """
     B = skel.n_bones
     rg, tg, phi, s, q = _split(skel, theta, kappa)
-    beta, w = q[:B], q[B]
     C, dCp, dCb = _chain(skel, phi, q, jacobian)
     if jacobian:
         Rg, dRg = exp_map_derivatives(rg)
     else:
         Rg, dRg = exp_map(rg), None
     across = skel.width_axes()[:, :, 1] * skel.lengths[:, None]  # dS_b/dw (0, l_b, 0)
-    tail_local = np.zeros((B, 4))
-    tail_local[:, 1] = beta * skel.lengths
-    tail_local[:, :3] += (w - 1.0) * across
-    tail_local[:, 3] = 1.0
+    tail_local = np.ones((B, 4))
+    tail_local[:, :3] = bone_vectors(skel, kappa)
     head_rest = C[:, :3, 3]
     tail_rest = np.einsum("bij,bj->bi", C[:, :3, :], tail_local)
     heads = s * head_rest @ Rg.T + tg

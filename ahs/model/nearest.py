@@ -32,7 +32,7 @@ import weakref
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["vertex_triangles", "closest_point_triangles", "closest_on_mesh", "SurfaceDistance",
+__all__ = ["vertex_triangles", "closest_point_triangles", "closest_on_mesh", "as_mesh", "SurfaceDistance",
            "point_surface_distance"]
 
 _ADJ: "weakref.WeakKeyDictionary[object, np.ndarray]" = weakref.WeakKeyDictionary()
@@ -166,9 +166,11 @@ def closest_on_mesh(points: np.ndarray, V: np.ndarray, triangles: np.ndarray, k:
     return cand[rows, best], bary[rows, best], d2[rows, best]
 
 
-def _mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    V = np.ascontiguousarray(np.asarray(V, dtype=np.float64))
-    F = np.ascontiguousarray(np.asarray(F, dtype=np.int64))
+def as_mesh(surface: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``(V (n, 3) float64, F (m, 3) int64)``, contiguous, of a surface ``(V, F)``
+    (ValueError naming the shapes otherwise)."""
+    V = np.ascontiguousarray(np.asarray(surface[0], dtype=np.float64))
+    F = np.ascontiguousarray(np.asarray(surface[1], dtype=np.int64))
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
         raise ValueError(f"a surface is (V (n, 3), F (m, 3)); got {V.shape}, {F.shape}")
     return V, F
@@ -185,7 +187,7 @@ class SurfaceDistance:
     def __init__(self, V: np.ndarray, F: np.ndarray) -> None:
         import igl
 
-        self.V, self.F = _mesh(V, F)
+        self.V, self.F = as_mesh((V, F))
         self._tree = igl.AABB()
         self._tree.init(self.V, self.F)
 
@@ -201,11 +203,6 @@ class SurfaceDistance:
 def point_surface_distance(points: np.ndarray, surface: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Exact distance (m) from each point (N, 3) to the closest point of a triangle
     mesh ``surface = (V (n, 3), F (m, 3))``, for one query (no tree kept)."""
-    import igl
-
-    P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    if len(P) == 0:
+    if np.asarray(points).size == 0:
         return np.zeros(0)
-    V, F = _mesh(*surface)
-    sq = igl.point_mesh_squared_distance(P, V, F)[0]
-    return np.sqrt(np.maximum(np.asarray(sq, dtype=np.float64), 0.0))
+    return SurfaceDistance(*surface)(points)
