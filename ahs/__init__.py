@@ -11,7 +11,19 @@ The Python API (:mod:`ahs.api`) is importable from here: :func:`fit_sequence`,
 run``), :func:`load_hand`.  They load on first use, so ``import ahs`` stays light.
 """
 
-from ahs.version import __version__
+import os as _os
+
+# OpenBLAS's idle worker threads spin for about 2^28 cycles (~0.1 s) after each
+# threaded call before they sleep.  On two cores that spin takes a core from the next
+# parallel step: measured in the render refinement, a BVH build right after the
+# solve's two-thread Cholesky took 24-33 ms against 12 ms; with a short timeout
+# (2^4 cycles) it is 12 ms and the Cholesky keeps its two threads.  OpenBLAS reads
+# the variable when it loads, so this acts when ``ahs`` is imported before numpy (the
+# CLI, and the processes it starts, which inherit it); a value the user set is kept.
+_os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+del _os
+
+from ahs.version import __version__  # noqa: E402
 
 __all__ = ["__version__", "fit_sequence", "fit_depth", "read_fit", "read_sequence", "sample_posterior",
            "simulate_sequence", "run_and_report", "load_hand", "FitResult", "Sequence", "HandModel", "Intrinsics"]

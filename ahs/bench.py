@@ -81,6 +81,7 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
         {"device", "variant", "threads", "triangles", "rows": [per stride dict]}.
     """
     import drjit as dr
+    from threadpoolctl import threadpool_limits
 
     from ahs.fit.data import prepare_data
     from ahs.fit.render import jacobian_mode
@@ -126,23 +127,26 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
             th[0, 6:] += rng.normal(0, sd, th.shape[1] - 6)
             return state.replace(theta=th)
 
-        for _ in range(2):
-            frame_iteration(perturbed(1e-3), True)
-        q0 = renderer.vertices("hand")
-        t_it, t_keep, t_bvh = [], [], []
-        n_rows = nnz = 0
-        r0 = prob.counters["rebuilds"]
-        for _ in range(repeats):
-            ta = time.perf_counter()
-            n_rows, nnz, a = frame_iteration(perturbed(1e-3), True)
-            t_it.append(time.perf_counter() - ta)
-            ta = time.perf_counter()
-            frame_iteration(perturbed(1e-6), False)  # a converging step: the BVH is kept
-            t_keep.append(time.perf_counter() - ta)
-            q = q0 + rng.normal(0, 1e-6, q0.shape)
-            tb = time.perf_counter()
-            renderer.set_vertices("hand", q, rebuild=True)
-            t_bvh.append(time.perf_counter() - tb)
+        # One BLAS thread, as the render fitter evaluates (ahs.fit.render); the short
+        # fit below sets its own threads, as `ahs fit` runs it.
+        with threadpool_limits(limits=1, user_api="blas"):
+            for _ in range(2):
+                frame_iteration(perturbed(1e-3), True)
+            q0 = renderer.vertices("hand")
+            t_it, t_keep, t_bvh = [], [], []
+            n_rows = nnz = 0
+            r0 = prob.counters["rebuilds"]
+            for _ in range(repeats):
+                ta = time.perf_counter()
+                n_rows, nnz, a = frame_iteration(perturbed(1e-3), True)
+                t_it.append(time.perf_counter() - ta)
+                ta = time.perf_counter()
+                frame_iteration(perturbed(1e-6), False)  # a converging step: the BVH is kept
+                t_keep.append(time.perf_counter() - ta)
+                q = q0 + rng.normal(0, 1e-6, q0.shape)
+                tb = time.perf_counter()
+                renderer.set_vertices("hand", q, rebuild=True)
+                t_bvh.append(time.perf_counter() - tb)
         kept = 2 * repeats - (prob.counters["rebuilds"] - r0)
         h, w = renderer.shape
         row = {"stride": stride, "resolution": f"{w}x{h}", "rays": h * w, "jacobian": mode,
@@ -232,11 +236,8 @@ def write_json(result: dict[str, Any], path: str | Path | None) -> None:
 
 
 def main_render(args: Any) -> int:
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):  # as the fitter runs (ahs.fit.render)
-        res = bench_render(sensor=args.sensor, level=args.level, strides=tuple(args.strides),
-                           repeats=args.repeats, threads=args.threads, jacobian=args.jacobian)
+    res = bench_render(sensor=args.sensor, level=args.level, strides=tuple(args.strides),
+                       repeats=args.repeats, threads=args.threads, jacobian=args.jacobian)
     print(f"ahs bench render: {res['device']}, {res['variant']}, {res['threads']} threads, "
           f"{res['triangles']} triangles (level {res['level']})")
     write_json(res, args.json)

@@ -25,6 +25,21 @@ def test_every_name_resolves_and_import_stays_light():
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
 
 
+def test_import_shortens_openblas_spin_and_keeps_a_users_value():
+    """``import ahs`` before numpy sets OpenBLAS's idle-thread timeout (see ahs/__init__),
+    and never replaces a value the user set."""
+    import os
+
+    code = "import os, ahs, numpy; print(os.environ.get('OPENBLAS_THREAD_TIMEOUT'))"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.stdout.strip() == "4", out.stderr
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**env, "OPENBLAS_THREAD_TIMEOUT": "20"})
+    assert out.stdout.strip() == "20", out.stderr
+    assert "_os" not in dir(ahs)
+
+
 @pytest.fixture(scope="module")
 def seq(tmp_path_factory):
     root = tmp_path_factory.mktemp("api")

@@ -107,7 +107,10 @@ class LMConfig:
             The render fit runs with one BLAS thread so that OpenBLAS's idle threads
             do not take the cores from Embree's BVH builds, but its dense Cholesky is
             the largest single cost of its iteration: measured on the bench's 3288
-            unknowns, 345 ms at one thread, 225 ms at two.
+            unknowns, 345 ms at one thread, 225 ms at two.  After a threaded call the
+            idle OpenBLAS threads spin (about 0.1 s by default) and slow the next BVH
+            build two to three times, unless OpenBLAS loaded with a short
+            ``OPENBLAS_THREAD_TIMEOUT``, which ``import ahs`` sets (ahs/__init__.py).
         mu_min: floor of the damping after an accepted step.  After a long run of
             good steps Nielsen's rule drives mu to ~1e-13; the first rejected step
             then costs many doublings (each one a wasted iteration) before the damping

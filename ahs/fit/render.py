@@ -155,7 +155,9 @@ class RenderFitter:
         solve_threads = max((int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"),
                             default=1)
         # One BLAS thread: OpenBLAS threads spin after each call and take the cores
-        # from Embree's BVH build (measured: a build 15 -> 30 ms on 2 cores).
+        # from Embree's BVH build (measured: a build 15 -> 30 ms on 2 cores).  The
+        # solve's threads spin too, unless OpenBLAS was loaded with a short
+        # OPENBLAS_THREAD_TIMEOUT (``import ahs`` sets it; see ahs/__init__.py).
         with threadpool_limits(limits=1, user_api="blas"):
             return self._fit(prob, init, t0, to_dict, solve_threads)
 
