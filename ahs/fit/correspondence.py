@@ -64,6 +64,7 @@ import numpy as np
 
 from ahs.config import to_dict
 from ahs.fit import energy as en
+from ahs.fit.data_terms import Silhouettes, robust_kernel
 from ahs.fit import forked
 from ahs.fit.lm import LMConfig, minimise
 from ahs.fit.stopping import stopped_moving
@@ -344,7 +345,7 @@ class CorrespondenceFitter:
 
         def point_energy(S: loop.SurfacePoints, idx):
             e2 = np.sum((L * (pts[idx] - S.positions)) ** 2, axis=1)
-            rho, _, _ = en.robust_kernel(e2, ecfg.sigma_x, ecfg.kernel)
+            rho, _, _ = robust_kernel(e2, ecfg.sigma_x, ecfg.kernel)
             return ecfg.lambda_data * rho + ecfg.lambda_norm * np.sum((nrm[idx] - S.normals) ** 2, axis=1), e2
 
         def post(state: en.State) -> en.State:
@@ -376,7 +377,7 @@ class CorrespondenceFitter:
 
     def _lifted_stage(self, model: Any, stage: Stage, state: en.State, pts: np.ndarray, nrm: np.ndarray,
                       frame_of: np.ndarray, keep: np.ndarray, F: int, gaps: np.ndarray,
-                      sil: en.Silhouettes | None, left: float, cb: Callable, it0: int) -> tuple[en.State, Any]:
+                      sil: Silhouettes | None, left: float, cb: Callable, it0: int) -> tuple[en.State, Any]:
         """One lifted LM stage on the points of the frames in ``keep`` (F,) bool (at most
         ``stage.points`` per frame); the correspondences of the other points are carried
         through unchanged, and marked stale in ``self._fresh``: a later stage that uses
@@ -401,7 +402,7 @@ class CorrespondenceFitter:
         return res.state.replace(face_idx=fi, uv=uv), res
 
     def _pose_hypotheses(self, model: Any, stage: Stage, state: en.State, pts: np.ndarray, nrm: np.ndarray,
-                         frame_of: np.ndarray, keep: np.ndarray, F: int, gaps: np.ndarray, sil: en.Silhouettes,
+                         frame_of: np.ndarray, keep: np.ndarray, F: int, gaps: np.ndarray, sil: Silhouettes,
                          left: float, cb: Callable, it0: int) -> tuple[en.State, Any, np.ndarray]:
         """A pose-only stage run with and without the silhouette term from ``state``;
         each frame keeps the poses and correspondences of the run with the lower
@@ -454,7 +455,7 @@ class CorrespondenceFitter:
         return a.replace(theta=theta, face_idx=fi, uv=uv), res, use_a
 
     def _screen(self, model: Any, pts: np.ndarray, nrm: np.ndarray, frame_of: np.ndarray, F: int,
-                gaps: np.ndarray, state: en.State, sil: en.Silhouettes | None) -> tuple[np.ndarray, dict[str, Any]]:
+                gaps: np.ndarray, state: en.State, sil: Silhouettes | None) -> tuple[np.ndarray, dict[str, Any]]:
         """Which frames may fit the shape (:attr:`CorrespondenceConfig.screen_factor`):
         (F,) bool, and what was measured (per-frame mean point-to-model distance in mm,
         and mean squared silhouette overflow in px^2 where the silhouettes are on)."""
@@ -509,7 +510,7 @@ class CorrespondenceFitter:
             if self.callback is not None:
                 self.callback(entry)
 
-        sil = en.Silhouettes.from_data(data, cfg.energy.m2d_dilate_px) if cfg.energy.lambda_m2d > 0 else None
+        sil = Silhouettes.from_data(data, cfg.energy.m2d_dilate_px) if cfg.energy.lambda_m2d > 0 else None
         if sil is not None and not sil.usable.any():
             sil = None  # no frame has a mask: the term is off, and there is nothing to choose
         active = np.ones(F, bool)

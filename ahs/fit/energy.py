@@ -193,11 +193,16 @@ scale      W (kappa - 1) (:func:`scale_prior_root`), a Gaussian prior about the
            this one (fitted 0.95-1.03 for true 0.96-1.15), and what lengthens its bones
            is still open.
 
-The priors (prior, motion, scale, skeleton, L2) are pure terms of :mod:`ahs.fit.priors`
-and the ARAP residuals pure functions of :mod:`ahs.fit.arap`; the data, normal and
-silhouette rows are evaluated per frame by :class:`Problem`, which assembles every
-term into one sparse J (:meth:`Problem._place` puts a term's blocks in its columns).
-The Jacobians are checked against central differences in tests/fit/test_energy.py.
+Every term is a pure function: the priors (prior, motion, scale, skeleton, L2) of
+:mod:`ahs.fit.priors` over their own unknowns, the ARAP residuals of :mod:`ahs.fit.arap`,
+and the data, normal and model-to-data terms of :mod:`ahs.fit.data_terms` over the posed
+surface they see (their derivatives with respect to each point's support of posed
+control vertices and its patch coordinates).  :class:`Problem` poses each frame, chains
+the data terms' derivatives through the skinning (:meth:`Problem._surface_columns`) and
+assembles every term into one sparse J (:meth:`Problem._place` puts a prior's blocks in
+its columns).  Each term's derivatives are checked against central differences in
+tests/fit/test_priors.py and tests/fit/test_data_terms.py, the assembled J in
+tests/fit/test_energy.py.
 """
 
 from __future__ import annotations
@@ -210,12 +215,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from ahs.fit import arap
+from ahs.fit.data_terms import Silhouettes, data_term, model_to_data_term, normal_term, sample_surface
 from ahs.fit.joints import JointRegressor, build_regressor, rest_joints
 from ahs.fit.priors import core_l2_term, instance_l2_term, motion_term, pose_prior_term, scale_term, skeleton_term
 from ahs.model import kinematics as kin
 from ahs.model import loop
 from ahs.model import loop_tables as tab
-from ahs.imaging.camera import project, project_jacobian
 from ahs.model.shape import digit_of_bone
 
 if TYPE_CHECKING:
@@ -224,8 +229,6 @@ if TYPE_CHECKING:
 __all__ = [
     "EnergyConfig",
     "TERMS",
-    "robust_jacobian",
-    "robust_kernel",
     "EnergyModel",
     "SurfaceBasis",
     "surface_basis",
@@ -390,51 +393,6 @@ class EnergyConfig:
 # --------------------------------------------------------------------------- #
 # Robust kernel
 # --------------------------------------------------------------------------- #
-
-
-def robust_kernel(s: np.ndarray, sigma: float, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """rho(s), g(s) = sqrt(rho(s)/s) and g'(s) for squared residual norms s >= 0.
-
-    The kernels are negative log-likelihoods of the noise in units of sigma
-    (``x = s / sigma^2``): Cauchy ``log(1 + x)``, Geman-McClure ``x / (1 + x)``,
-    L2 ``x``; all ``~ s / sigma^2`` for ``s << sigma^2``.
-
-    Args:
-        s: (N,) squared residual norms (cm^2).
-        sigma: kernel width (cm).
-        kind: "cauchy", "geman_mcclure" or "l2".
-
-    Returns:
-        rho, g, dg: (N,) each.
-    """
-    s = np.asarray(s, dtype=np.float64)
-    s2 = sigma * sigma
-    x = s / s2
-    if kind == "l2":
-        h = np.ones_like(s)
-        dh = np.zeros_like(s)
-    elif kind == "geman_mcclure":
-        h = 1.0 / (1.0 + x)
-        dh = -h * h
-    elif kind == "cauchy":
-        small = x < 1e-4
-        xs = np.where(small, 1.0, x)
-        lg = np.log1p(xs)
-        h = np.where(small, 1.0 - x / 2 + x * x / 3 - x**3 / 4, lg / xs)
-        dh = np.where(small, -0.5 + 2 * x / 3 - 0.75 * x * x, (xs / (1.0 + xs) - lg) / (xs * xs))
-    else:
-        raise ValueError(f"unknown kernel {kind!r}")
-    # rho = x h(x); g = sqrt(rho / s) = sqrt(h) / sigma; dg/ds = h'(x) / (2 sigma^3 sqrt(h)).
-    g = np.sqrt(h) / sigma
-    dg = dh / (2.0 * s2 * sigma * np.sqrt(h))
-    return x * h, g, dg
-
-
-def robust_jacobian(g: np.ndarray, dg: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """(n, d, d) ``g I + 2 g'(s) e e^T``: the derivative of the robust residual
-    ``g(s) e`` (``s = |e|^2``, :func:`robust_kernel`) with respect to ``e`` (n, d)."""
-    d = e.shape[1]
-    return g[:, None, None] * np.eye(d) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :]
 
 
 # --------------------------------------------------------------------------- #
@@ -631,52 +589,6 @@ def posed_instance(model: Any, core: np.ndarray, kappa: np.ndarray, theta: np.nd
     """
     X = kin.pose_vertices(model.skeleton, model.template.weights, np.asarray(core, float), theta, kappa).points
     return X if offset is None else X + offset
-
-
-@dataclass(frozen=True)
-class Silhouettes:
-    """The observed hand silhouettes, for the model-to-data term.
-
-    Attributes:
-        fx, fy, cx, cy: the camera (pixels).
-        inside: (F, H, W) bool, each frame's hand mask dilated by ``m2d_dilate_px``.
-        nearest: (F, H, W, 2) int16 (row, column) of the nearest inside pixel
-            (``scipy.ndimage.distance_transform_edt`` indices).
-        usable: (F,) bool, frames with a non-empty mask.
-        depth: (F, H, W) float32 observed z-depth (metres, 0 = none), for
-            ``m2d_occupied_m``; None: the masks alone.
-    """
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    inside: np.ndarray
-    nearest: np.ndarray
-    usable: np.ndarray
-    depth: np.ndarray | None = None
-
-    @staticmethod
-    def from_data(data: Any, dilate_px: int = 2) -> "Silhouettes":
-        """From :class:`ahs.fit.types.FitData` (its frames' masks and intrinsics)."""
-        from scipy import ndimage
-
-        intr = data.intrinsics
-        masks = np.stack([np.asarray(fr.mask, dtype=bool) for fr in data.frames])
-        if dilate_px > 0:
-            st = ndimage.generate_binary_structure(2, 1)
-            masks = np.stack([ndimage.binary_dilation(m, st, iterations=dilate_px) for m in masks])
-        nearest = np.zeros(masks.shape + (2,), dtype=np.int16)
-        usable = masks.reshape(len(masks), -1).any(axis=1)
-        for f, m in enumerate(masks):
-            if usable[f]:
-                idx = ndimage.distance_transform_edt(~m, return_distances=False, return_indices=True)
-                nearest[f] = np.moveaxis(idx, 0, -1)
-        depth = None
-        if all(getattr(fr, "depth", None) is not None for fr in data.frames):
-            depth = np.stack([np.asarray(fr.depth, dtype=np.float32) for fr in data.frames])
-        return Silhouettes(float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), masks, nearest,
-                           usable, depth)
 
 
 # --------------------------------------------------------------------------- #
@@ -973,15 +885,14 @@ class Problem:
         return out
 
     def _frame_terms(self, f: int, state: State, basis: SurfaceBasis, jacobian: bool) -> dict[str, Any]:
-        """Frame f's rows: its points' data and normal residuals, its silhouette rows,
-        and (with ``jacobian``) the fixed-width Jacobian rows of its points.  Pure: it
-        returns them.  Measured: computing two thirds of the frames in a forked child
+        """Frame f's rows: its points' data and normal residuals, its model-to-data
+        rows (:mod:`ahs.fit.data_terms`), and (with ``jacobian``) the fixed-width
+        Jacobian rows of its points.  It returns them and changes nothing.  Measured: computing two thirds of the frames in a forked child
         while this process did the rest and the shape terms made a shape-stage Jacobian
         slower (0.84 against 0.73 s): the rows are 62 MB to send back (the padded
         supports' zeros are dropped only at assembly), and the child computed a frame
         in 39 ms against 23 ms here."""
         cfg, em, L = self.cfg, self.em, self.cfg.length_unit
-        sd, sn = np.sqrt(cfg.lambda_data), np.sqrt(cfg.lambda_norm)
         sil = self.silhouettes
         idx = self.frame_slices[f]
         out: dict[str, Any] = {"frame": f, "idx": idx, "m2d_r": None, "m2d": None, "data": None,
@@ -999,35 +910,13 @@ class Problem:
         b = SurfaceBasis(*(None if a is None else a[idx]
                            for a in (getattr(basis, fl.name) for fl in dataclasses.fields(basis))))
         cols = b.cols
-        Xc = X[cols]  # (n, K, 3)
-        S = np.einsum("nk,nkd->nd", b.w, Xc)
-        Su = np.einsum("nk,nkd->nd", b.wu, Xc)
-        Sv = np.einsum("nk,nkd->nd", b.wv, Xc)
-        e = L * (self.points[idx] - S)
-        s = np.sum(e * e, axis=1)
-        rho, g, dg = robust_kernel(s, cfg.sigma_x, cfg.kernel)
-        out["data"] = sd * g[:, None] * e
-        # Row blocks per point: 3 data rows, 3 normal rows -> d/dX (n, R, K, 3), d/duv (n, R, 2).
-        Mrob = sd * robust_jacobian(g, dg, e)
-        JX_d = -L * Mrob[:, :, None, :] * b.w[:, None, :, None]  # (n,3,K,3)
-        Juv_d = -L * np.einsum("nrc,ncj->nrj", Mrob, np.stack([Su, Sv], axis=2))
         use_n = cfg.lambda_norm > 0
+        surf = sample_surface(b, X[cols], second=jacobian and use_n)
+        out["data"], JX_d, Juv_d = data_term(self.points[idx], surf, length_unit=L, sigma=cfg.sigma_x,
+                                             kernel=cfg.kernel, weight=cfg.lambda_data, jacobian=jacobian)
         if use_n:
-            c = np.cross(Su, Sv)
-            cn = np.maximum(np.linalg.norm(c, axis=1), 1e-300)
-            Nrm = c / cn[:, None]
-            out["normals"] = sn * (self.normals[idx] - Nrm)
-            if jacobian:
-                Pn = (np.eye(3) - Nrm[:, :, None] * Nrm[:, None, :]) / cn[:, None, None]
-                Suu = np.einsum("nk,nkd->nd", b.wuu, Xc)
-                Suv = np.einsum("nk,nkd->nd", b.wuv, Xc)
-                Svv = np.einsum("nk,nkd->nd", b.wvv, Xc)
-                dcu = np.cross(Suu, Sv) + np.cross(Su, Suv)
-                dcv = np.cross(Suv, Sv) + np.cross(Su, Svv)
-                Juv_n = -sn * np.einsum("nrc,ncj->nrj", Pn, np.stack([dcu, dcv], axis=2))
-                Gu = -Pn @ kin.skew(Sv)
-                Gv = Pn @ kin.skew(Su)
-                JX_n = -sn * (Gu[:, :, None, :] * b.wu[:, None, :, None] + Gv[:, :, None, :] * b.wv[:, None, :, None])
+            out["normals"], JX_n, Juv_n = normal_term(self.normals[idx], surf, weight=cfg.lambda_norm,
+                                                      jacobian=jacobian)
         if not jacobian:
             return out
         if use_n:
@@ -1078,57 +967,24 @@ class Problem:
 
     def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
                    rows: list, cols_out: list, vals: list) -> None:
-        """Model-to-data rows of frame f (into ``r_out``, (n_samples, 2), and the COO
-        lists): for every surface sample that projects outside the (dilated) observed mask, ``sqrt(lambda_m2d / S) (pi(x) - q)`` in pixels, q the
-        centre of the nearest mask pixel (held fixed, as a closest point in ICP), S the
-        number of samples; so the frame's energy is lambda_m2d times the mean squared
-        pixel distance of its samples outside the silhouette.  Samples over an observed
-        surface no more than ``m2d_occupied_m`` behind them are not outside (the
-        pixel is not free space).  With ``m2d_sigma_px``
-        the residual is ``sigma g(s) e`` (``s = |e|^2``, :func:`robust_kernel`, Cauchy),
-        with the exact Jacobian ``sigma (g I + 2 g'(s) e e^T) de``, as the data term."""
+        """Model-to-data rows of frame f (:func:`ahs.fit.data_terms.model_to_data_term`
+        over the model's surface samples) into ``r_out`` ((n_samples, 2)) and, chained
+        through the skinning, the COO lists."""
         em, sil, cfg = self.em, self.silhouettes, self.cfg
         assert sil is not None and em.m2d_w is not None
         n_s = len(em.m2d_w)
-        X = posed.points
         cols = em.m2d_cols
-        x = np.einsum("nk,nkd->nd", em.m2d_w, X[cols])  # (S, 3) camera frame
-        z = x[:, 2]
-        ok = z > 1e-3
-        zs = np.where(ok, z, 1.0)
-        xs = np.column_stack([x[:, :2], zs])  # points behind the camera project from z = 1
-        u, v = project(xs, sil).T
-        H, W = sil.inside.shape[1:]
-        ci = np.clip(np.floor(u).astype(np.int64), 0, W - 1)
-        ri = np.clip(np.floor(v).astype(np.int64), 0, H - 1)
-        out = ok & ~sil.inside[f, ri, ci]
-        if sil.depth is not None and cfg.m2d_occupied_m > 0:
-            zo = sil.depth[f, ri, ci]
-            out &= ~((zo > 0) & (zo < z + cfg.m2d_occupied_m))
-        if not out.any():
+        x = np.einsum("nk,nkd->nd", em.m2d_w, posed.points[cols])  # (S, 3) camera frame
+        k, r, JX = model_to_data_term(x, em.m2d_w, sil, f, weight=cfg.lambda_m2d, occupied_m=cfg.m2d_occupied_m,
+                                      sigma_px=cfg.m2d_sigma_px, jacobian=jacobian)
+        if len(k) == 0:
             return
-        k = np.flatnonzero(out)
-        q = sil.nearest[f, ri[k], ci[k]].astype(np.float64)  # (n, 2) row, col
-        w = np.sqrt(cfg.lambda_m2d / n_s)
-        e = np.stack([u[k] - (q[:, 1] + 0.5), v[k] - (q[:, 0] + 0.5)], axis=1)  # (n, 2) px
-        sig = cfg.m2d_sigma_px
-        if sig > 0:
-            _, g, dg = robust_kernel(np.sum(e * e, axis=1), sig, "cauchy")
-            sg, sdg = sig * g, sig * dg
-            r_out[k] = w * sg[:, None] * e
-        else:
-            r_out[k] = w * e
+        r_out[k] = r
         if not jacobian:
             return
-        Jp = project_jacobian(xs[k], sil)
-        if sig > 0:
-            Jp = np.matmul(robust_jacobian(sg, sdg, e), Jp)
-        ck = cols[k]
-        wk = em.m2d_w[k]
-        JX = w * Jp[:, :, None, :] * wk[:, None, :, None]  # (n, 2, K, 3)
         row0 = 2 * (f * n_s + k)  # (n,)
         rr = row0[:, None] + np.arange(2)  # (n, 2)
-        bc, bv = self._surface_columns(f, posed, ck, JX)
+        bc, bv = self._surface_columns(f, posed, cols[k], JX)
         if bc:
             cc = np.concatenate(bc, axis=1)  # (n, Wd)
             vv = np.concatenate(bv, axis=2)  # (n, 2, Wd)

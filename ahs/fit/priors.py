@@ -14,7 +14,9 @@ block name -> matrix.  A fitter places the columns in its own layout.  The ARAP 
 are pure functions of :mod:`ahs.fit.arap`.  The weights, their units and the
 measurements behind them are documented with :class:`ahs.fit.energy.EnergyConfig`.
 
-Both fitters use these terms: the correspondence fit in :class:`ahs.fit.energy.Problem`,
+The data terms (point to surface, normals, model to data) are pure terms of
+:mod:`ahs.fit.data_terms`.  Both fitters use these terms: the correspondence fit in
+:class:`ahs.fit.energy.Problem`,
 the render refinement through the same problem's prior rows.  Each Jacobian is checked
 against central differences in ``tests/fit/test_priors.py``.
 """

@@ -86,6 +86,7 @@ from scipy import ndimage
 from scipy.sparse.linalg import LinearOperator
 
 from ahs.fit import energy as en
+from ahs.fit.data_terms import robust_kernel
 from ahs.fit.data import flying_pixels
 from ahs.fit.types import FitData, FitParams
 from ahs.model import kinematics as kin
@@ -672,7 +673,7 @@ class RenderProblem:
             s = e * e
             tau2 = cfg.truncation ** 2
             inside = s < tau2
-            rho, g, dg = en.robust_kernel(np.minimum(s, tau2), cfg.sigma_depth, cfg.kernel)
+            rho, g, dg = robust_kernel(np.minimum(s, tau2), cfg.sigma_depth, cfg.kernel)
             sw = np.sqrt(w * cfg.lambda_depth)
             r = np.where(inside, sw * g * e, sw * np.sqrt(rho))
             dr_de = np.where(inside, sw * (g + 2.0 * dg * s), 0.0)
@@ -687,7 +688,7 @@ class RenderProblem:
             c = np.einsum("nk,nkd->nd", pbary, q[tv])
             e = L * (pt - c)
             s = np.sum(e * e, axis=1)
-            rho, g, dg = en.robust_kernel(s, cfg.sigma_depth, cfg.kernel)
+            rho, g, dg = robust_kernel(s, cfg.sigma_depth, cfg.kernel)
             sw = np.sqrt(w * cfg.lambda_points)
             r = sw * g[:, None] * e  # (n, 3)
             Mrob = sw * (g[:, None, None] * np.eye(3) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :])

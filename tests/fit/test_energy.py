@@ -10,6 +10,7 @@ import scipy.sparse as sp
 
 from ahs.fit import arap
 from ahs.fit import energy as en
+from ahs.fit.data_terms import Silhouettes, robust_kernel
 from ahs.fit import lm
 from ahs.fit.joints import build_regressor, rest_joints
 from ahs.model import kinematics as kin
@@ -31,12 +32,12 @@ def hand():
 def test_kernel_consistent(kind):
     s = np.concatenate([[0.0, 1e-9, 1e-6], np.geomspace(1e-4, 30, 40)])
     sigma = 0.3
-    rho, g, dg = en.robust_kernel(s, sigma, kind)
+    rho, g, dg = robust_kernel(s, sigma, kind)
     assert np.allclose(g * g * s, rho, rtol=1e-10, atol=1e-14)
     assert np.allclose(rho[:3], s[:3] / sigma**2, rtol=1e-4)
     h = 1e-7 * np.maximum(s, 1e-3)
-    gp = en.robust_kernel(s + h, sigma, kind)[1]
-    gm = en.robust_kernel(np.maximum(s - h, 0), sigma, kind)[1]
+    gp = robust_kernel(s + h, sigma, kind)[1]
+    gm = robust_kernel(np.maximum(s - h, 0), sigma, kind)[1]
     fd = (gp - gm) / (s + h - np.maximum(s - h, 0))
     assert np.allclose(dg, fd, rtol=1e-5, atol=1e-8)
 
@@ -211,7 +212,7 @@ def test_data_residual_is_robust_energy(hand, rng):
     ev = prob.evaluate(st, False)
     S = prob.surface_points(st)
     e2 = np.sum((100 * (prob.points - S)) ** 2, axis=1)
-    rho, _, _ = en.robust_kernel(e2, 0.3, "cauchy")
+    rho, _, _ = robust_kernel(e2, 0.3, "cauchy")
     assert np.isclose(ev["terms"]["data"], rho.sum())
 
 
@@ -327,7 +328,7 @@ def _silhouettes(F, H=120, W=160, pixels=((60, 80),)):
         masks[r, c] = True
     frames = [SimpleNamespace(mask=masks) for _ in range(F)]
     intr = Intrinsics(width=W, height=H, fx=120.0, fy=120.0, cx=80.0, cy=60.0, depth_unit_mm=1.0)
-    return en.Silhouettes.from_data(SimpleNamespace(intrinsics=intr, frames=frames), dilate_px=0)
+    return Silhouettes.from_data(SimpleNamespace(intrinsics=intr, frames=frames), dilate_px=0)
 
 
 @pytest.mark.parametrize("sigma_px", [0.0, 3.0])
