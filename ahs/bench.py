@@ -31,6 +31,11 @@ first), fits each and reads the fit's ``result.json``:
   time per iteration, and what it goes to: ``stage_<name>_evaluate_s`` /
   ``_solve_s`` / ``_reproject_s`` where the fitter records them (``"n/a"`` where it
   does not), ``render_evaluate_s`` / ``render_solve_s``;
+* the render stage's frame-iteration in the fit's own LM iterations (its start's
+  renders are set-up), in milliseconds and in BVH builds of the same mesh timed after
+  the fit, and the share of its renders that rebuilt the BVH: ``ahs bench render``
+  measures the same from a synthetic start (every joint 2 degrees off), whose larger
+  steps rebuild at almost every iteration;
 * the accuracy against the truth (``metrics.gt``): rest-model and posed-surface
   errors, bone lengths, the best-scaled template's rest error and whether the fit
   beats it.
@@ -423,7 +428,50 @@ def fit_row(frames: int, wall_s: float, doc: dict[str, Any], write_s: float | No
             "write_s": write_s, "gt_evaluation_s": gt_evaluation_s, "other_s": other_s,
             "iterations": iterations, "per_iteration_ms": per_it, "breakdown": breakdown,
             "accuracy": _accuracy(metrics.get("gt")), "stage_accuracy": stage_accuracy,
-            "stop_reasons": stops, "timings": timings}
+            "stop_reasons": stops, "timings": timings, "render_frames": _render_frames(doc)}
+
+
+def _render_frames(doc: dict[str, Any]) -> dict[str, Any] | None:
+    """The render stage's per-frame cost in its LM iterations (``extra.render``, the
+    ``lm_*`` counters; the start's renders are set-up): the mean frame-iteration (all
+    the work on one frame in one LM iteration: the trial's render, rows and Jacobian,
+    rejected steps included) and the share of those renders that rebuilt the BVH; None
+    without a render stage or for fits written before these counters."""
+    r = (doc.get("extra") or {}).get("render")
+    if not isinstance(r, dict) or _float_or_none(r.get("lm_frame_s")) is None:
+        return None
+    its, n_frames = int(r.get("iterations") or 0), len(doc.get("stems") or [])
+    if its <= 0 or n_frames <= 0:
+        return None
+    return {"frame_iteration_ms": 1e3 * float(r["lm_frame_s"]) / (its * n_frames),
+            "rebuild_fraction": int(r.get("lm_bvh_rebuilds", 0)) / max(int(r.get("lm_renders", 0)), 1),
+            "triangles": r.get("triangles"), "resolution": r.get("resolution")}
+
+
+def _bvh_build_ms(handedness: str, level: int, repeats: int = 15) -> float:
+    """Median time of one BVH build of the rendered hand (the level-``level``
+    tessellation of the template, as the render fitter builds it: positions pushed to
+    Mitsuba and the scene rebuilt; one BLAS thread, as the fitter evaluates)."""
+    from threadpoolctl import threadpool_limits
+
+    from ahs.imaging.presets import load_preset
+    from ahs.imaging.render import DepthRenderer
+    from ahs.model.hand import load_hand
+
+    model = load_hand(handedness)
+    tess = model.tessellation(level)
+    q = np.asarray(tess.W @ model.template.vertices) + np.array([0.0, 0.0, 0.45])
+    r = DepthRenderer(load_preset("sr300").intrinsics, stride=4)
+    r.add_mesh("hand", q, tess.triangles)
+    rng = np.random.default_rng(0)
+    out = []
+    with threadpool_limits(limits=1, user_api="blas"):
+        for i in range(repeats + 2):
+            t = time.perf_counter()
+            r.set_vertices("hand", q + rng.normal(0, 1e-6, q.shape), rebuild=True)
+            if i >= 2:
+                out.append(time.perf_counter() - t)
+    return _median_ms(out)
 
 
 def _accuracy(gt: Any) -> dict[str, Any]:
@@ -513,6 +561,11 @@ def bench_fit(frames: Sequence[int] = (15, 5), method: str = "both", simulator: 
             doc = json.loads((out / "result.json").read_text(encoding="utf-8"))
             row = {**fit_row(n, wall, doc, spent.get("write_fit"), spent.get("truth_metrics")),
                    "simulate_s": sim_s}
+            if row["render_frames"] is not None:  # a BVH build of the same mesh, timed after the fit
+                level = int(((doc.get("config") or {}).get("render") or {}).get("energy", {}).get("level", 3))
+                rf = row["render_frames"]
+                rf["bvh_build_ms"] = _bvh_build_ms(doc.get("handedness") or "left", level)
+                rf["builds"] = rf["frame_iteration_ms"] / rf["bvh_build_ms"]
             runs.append(row)
             its = sum(row["iterations"].values())
             say(f"{_frames(n)}: fitted in {wall:.1f} s ({its} LM iterations)")
@@ -618,6 +671,16 @@ def fit_table(res: dict[str, Any]) -> str:
                 cells.append("n/a" if v is None else f"{v:.2f} s" + (f" = {1e3 * v / n:.0f} ms" if n else ""))
             key = f"render_{part}_s" if name == "render" else f"stage_{name}_{part}_s"
             out.append(line(f"  {name} {part} ({key})", cells))
+    if any(r.get("render_frames") for r in runs):
+        cells = []
+        for r in runs:
+            rf = r.get("render_frames")
+            cells.append("n/a" if not rf or "builds" not in rf else
+                         f"{rf['frame_iteration_ms']:.1f} ms = {rf['builds']:.2f} builds")
+        out.append(line("  render frame-iteration (one BVH build of the mesh timed after the fit)", cells))
+        out.append(line("  render: share of renders that rebuilt the BVH",
+                        ["n/a" if not r.get("render_frames") else f"{100 * r['render_frames']['rebuild_fraction']:.0f} %"
+                         for r in runs]))
     out.append("accuracy against ground truth (metrics.gt)")
     for k in FIT_ACCURACY:
         cells = []

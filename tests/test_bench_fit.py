@@ -86,6 +86,20 @@ def test_bench_fit_reports_wall_stages_iterations_and_accuracy(tmp_path, capsys)
     assert f"{res['ratio']:.2f} (frames 2.00)" in table
 
 
+def test_the_render_frame_iteration_comes_from_the_fits_lm_counters():
+    from ahs.bench import _render_frames
+
+    doc = {"stems": ["a", "b"], "extra": {"render": {
+        "iterations": 4, "lm_frame_s": 0.2, "lm_renders": 8, "lm_bvh_rebuilds": 2, "renders": 10,
+        "bvh_rebuilds": 4, "triangles": 100, "resolution": [120, 160]}}}
+    rf = _render_frames(doc)
+    assert rf["frame_iteration_ms"] == pytest.approx(25.0)  # 0.2 s over 4 iterations x 2 frames
+    assert rf["rebuild_fraction"] == 0.25  # of the LM's renders, not the start's
+    # A fit without a render stage, or written before the counters: nothing invented.
+    assert _render_frames({"stems": ["a"], "extra": {}}) is None
+    assert _render_frames({"stems": ["a"], "extra": {"render": {"iterations": 3, "renders": 5}}}) is None
+
+
 def test_bench_fit_refuses_before_any_work(tmp_path, capsys):
     from ahs.cli import main
 

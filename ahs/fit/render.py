@@ -174,7 +174,11 @@ class RenderFitter:
         def evaluate(st, jac):
             return prob.evaluate(st, mode if jac else False)
 
+        # The LM iterations' share of the per-frame counters (the start's render and BVH
+        # build are set-up, as in ``ahs bench render``).
+        before = dict(prob.counters)
         res = minimise(prob, state, lm_cfg, callback=self.callback, extra={"stage": "render"}, evaluate=evaluate)
+        in_lm = {k: prob.counters[k] - before[k] for k in prob.counters}
         t2 = time.perf_counter()
         ev = prob.evaluate(res.state, False)
         params = prob.params(res.state)
@@ -187,6 +191,8 @@ class RenderFitter:
                             "stopped": res.reason, "pixels": ev["stats"], "jacobian": mode,
                             "resolution": list(prob.renderer(0).shape),
                             "renders": prob.counters["renders"], "bvh_rebuilds": prob.counters["rebuilds"],
+                            "lm_renders": in_lm["renders"], "lm_bvh_rebuilds": in_lm["rebuilds"],
+                            "lm_frame_evaluations": in_lm["frame_evaluations"], "lm_frame_s": in_lm["frame_s"],
                             "triangles": int(len(prob.tess.triangles))}}
         return FitOutcome(method="render", params=params, energies=energies, history=res.history,
                           timings=timings, config={"render": to_dict(cfg)}, extra=extra)

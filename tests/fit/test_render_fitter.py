@@ -58,6 +58,11 @@ def test_refinement_moves_a_perturbed_pose_back_towards_the_truth(sim):
     assert out.history and all(h["stage"] == "render" for h in out.history)
     r = out.extra["render"]
     assert r["renders"] >= data.n_frames and 0 < r["bvh_rebuilds"] <= r["renders"]
+    # The LM iterations' share: one trial render per frame and iteration (the start's
+    # renders are set-up, not counted), at least one frame evaluation each.
+    assert r["lm_renders"] == r["renders"] - data.n_frames == r["iterations"] * data.n_frames
+    assert 0 <= r["lm_bvh_rebuilds"] <= r["lm_renders"] and r["lm_frame_evaluations"] >= r["lm_renders"]
+    assert 0 < r["lm_frame_s"] < out.timings["render_lm_s"]
 
 
 def test_a_tiny_motion_keeps_the_bvh_and_the_depth_is_still_exact(sim):
