@@ -399,26 +399,25 @@ def _as_bsr(J: sp.csr_matrix, row_block: int, col_block: int) -> sp.bsr_matrix:
 
 
 def _bsr_gram(B: sp.bsr_matrix, n: int) -> sp.csr_matrix:
-    """``B^T B`` as csr, cropped to (n, n), without the zeros stored inside blocks."""
+    """``B^T B`` as csr, cropped to (n, n), without the zeros stored inside blocks.
+
+    The crop: SciPy's ``S[:n][:, :n]`` goes through its general column indexing, which
+    measured 216 ms per call on the bench's 15-frame shape stage, half of forming the
+    reduced system (6.5 of 12.4 s in a fit).  Here the rows are cut by their pointers
+    and the few entries in padding columns are made zeros in column 0, which the
+    ``eliminate_zeros`` that every Gram matrix gets removes (so no copy of S is made):
+    the same entries in the same order.
+    """
     S = (B.T @ B).tocsr()
     if S.shape[0] != n:
-        S = _crop_leading(S, n)
+        end = S.indptr[n]
+        idx, data = S.indices[:end], S.data[:end]
+        pad = idx >= n
+        idx[pad] = 0
+        data[pad] = 0.0
+        S = sp.csr_matrix((data, idx, S.indptr[:n + 1]), shape=(n, n))
     S.eliminate_zeros()
     return S
-
-
-def _crop_leading(S: sp.csr_matrix, n: int) -> sp.csr_matrix:
-    """``S[:n, :n]`` of a csr matrix, entries in the same order, in one pass over them.
-
-    SciPy's ``S[:n][:, :n]`` goes through its general column indexing: measured on the
-    bench's 15-frame shape stage, 216 ms per call, half of forming the reduced system
-    (6.5 of 12.4 s in a fit); this is a mask over the kept rows' entries.
-    """
-    end = S.indptr[n]
-    idx = S.indices[:end]
-    keep = idx < n
-    cs = np.concatenate([[0], np.cumsum(keep)])
-    return sp.csr_matrix((S.data[:end][keep], idx[keep], cs[S.indptr[:n + 1]]), shape=(n, n))
 
 
 def _split_columns(J: sp.csr_matrix, n1: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
