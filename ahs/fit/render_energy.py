@@ -37,6 +37,10 @@ silhouette  ``R & ~H`` where the observed pixel is background (no depth, or fart
             Pixels where the sensor sees something near the model's depth that is
             not labelled hand (the forearm past the segmentation cut) pull nothing.
 
+The terms' arithmetic (residuals and their derivatives with respect to the surface
+point seen at each pixel) is in :mod:`ahs.fit.render_terms`; this module renders,
+assigns pixels to terms and chains the derivatives to the unknowns.
+
 Why not plain AD, or Mitsuba's projective integrators: the gradient of ray-cast depth
 through the triangle hit has no visibility term, so it cannot move a silhouette
 (FACTS.md; on a whole-image loss it even had the wrong sign).  Mitsuba's
@@ -86,12 +90,12 @@ from scipy import ndimage
 from scipy.sparse.linalg import LinearOperator
 
 from ahs.fit import energy as en
-from ahs.fit.data_terms import robust_kernel
+from ahs.fit.render_terms import depth_term, points_term, silhouette_term
 from ahs.fit.data import flying_pixels
 from ahs.fit.types import FitData, FitParams
 from ahs.model import kinematics as kin
 from ahs.model import nearest
-from ahs.imaging.camera import Intrinsics, project, project_jacobian, ray_directions
+from ahs.imaging.camera import Intrinsics, project, ray_directions
 
 __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem", "RENDER_TERMS",
            "padded_rows", "triangle_supports"]
@@ -667,17 +671,10 @@ class RenderProblem:
         # -- depth: truncated robust residuals on pixels both images call hand.
         ray, zm, dzdh, dbary = depth_rows
         if len(ray):
-            zo = tg.depth.ravel()[ray]
-            cos = tg.cosine.ravel()[ray]
-            e = L * cos * (zm - zo)
-            s = e * e
-            tau2 = cfg.truncation ** 2
-            inside = s < tau2
-            rho, g, dg = robust_kernel(np.minimum(s, tau2), cfg.sigma_depth, cfg.kernel)
-            sw = np.sqrt(w * cfg.lambda_depth)
-            r = np.where(inside, sw * g * e, sw * np.sqrt(rho))
-            dr_de = np.where(inside, sw * (g + 2.0 * dg * s), 0.0)
-            rows.add(r, assignment["d_tri"], dbary, (dr_de * L * cos)[:, None] * dzdh)
+            r, c = depth_term(zm, tg.depth.ravel()[ray], tg.cosine.ravel()[ray], dzdh, length_unit=L,
+                              sigma=cfg.sigma_depth, kernel=cfg.kernel, truncation=cfg.truncation,
+                              weight=w * cfg.lambda_depth)
+            rows.add(r, assignment["d_tri"], dbary, c)
             terms["depth"] = float(r @ r)
         else:
             terms["depth"] = 0.0
@@ -685,14 +682,9 @@ class RenderProblem:
         pt, ptri, pbary = assignment["p_pts"], assignment["p_tri"], assignment["p_bary"]
         if len(pt):
             tv = self.tess.triangles[ptri]
-            c = np.einsum("nk,nkd->nd", pbary, q[tv])
-            e = L * (pt - c)
-            s = np.sum(e * e, axis=1)
-            rho, g, dg = robust_kernel(s, cfg.sigma_depth, cfg.kernel)
-            sw = np.sqrt(w * cfg.lambda_points)
-            r = sw * g[:, None] * e  # (n, 3)
-            Mrob = sw * (g[:, None, None] * np.eye(3) + 2.0 * dg[:, None, None] * e[:, :, None] * e[:, None, :])
-            rows.add(r.ravel(), np.repeat(ptri, 3), np.repeat(pbary, 3, axis=0), (-L * Mrob).reshape(-1, 3))
+            r, c = points_term(pt, np.einsum("nk,nkd->nd", pbary, q[tv]), length_unit=L, sigma=cfg.sigma_depth,
+                               kernel=cfg.kernel, weight=w * cfg.lambda_points)
+            rows.add(r.ravel(), np.repeat(ptri, 3), np.repeat(pbary, 3, axis=0), c.reshape(-1, 3))
             terms["points"] = float(np.sum(r * r))
         else:
             terms["points"] = 0.0
@@ -700,12 +692,9 @@ class RenderProblem:
         stri, sbary, starget = assignment["s_tri"], assignment["s_bary"], assignment["s_target"]
         if len(stri):
             tv = self.tess.triangles[stri]
-            h = np.einsum("nk,nkd->nd", sbary, q[tv])
-            uv = project(h, self.intr)
-            sw = np.sqrt(w * cfg.lambda_silhouette) / cfg.sigma_px
-            r = sw * (uv - starget)
-            P = project_jacobian(h, self.intr)
-            rows.add(r.ravel(), np.repeat(stri, 2), np.repeat(sbary, 2, axis=0), (sw * P).reshape(-1, 3))
+            r, c = silhouette_term(np.einsum("nk,nkd->nd", sbary, q[tv]), starget, self.intr,
+                                   sigma_px=cfg.sigma_px, weight=w * cfg.lambda_silhouette)
+            rows.add(r.ravel(), np.repeat(stri, 2), np.repeat(sbary, 2, axis=0), c.reshape(-1, 3))
             terms["silhouette"] = float(np.sum(r * r))
         else:
             terms["silhouette"] = 0.0
