@@ -87,15 +87,14 @@ class SurfaceSample:
     """The limit surface at n correspondences of one frame.
 
     Attributes:
-        w, wu, wv: (n, K) basis weights of the position and its u, v derivatives on
-            each point's support.
+        basis: the points' :class:`ahs.fit.energy.SurfaceBasis` (the weights ``w``,
+            ``wu``, ``wv`` (n, K) of the position and its u, v derivatives on each
+            point's support: how the terms' derivatives reach the control vertices).
         S, Su, Sv: (n, 3) position and tangents (metres, metres per unit of u / v).
         Suu, Suv, Svv: (n, 3) second derivatives, or None when not asked for.
     """
 
-    w: np.ndarray
-    wu: np.ndarray
-    wv: np.ndarray
+    basis: Any
     S: np.ndarray
     Su: np.ndarray
     Sv: np.ndarray
@@ -117,11 +116,11 @@ def sample_surface(basis: Any, Xc: np.ndarray, second: bool = False) -> SurfaceS
     Su = np.einsum("nk,nkd->nd", basis.wu, Xc)
     Sv = np.einsum("nk,nkd->nd", basis.wv, Xc)
     if not second:
-        return SurfaceSample(basis.w, basis.wu, basis.wv, S, Su, Sv)
+        return SurfaceSample(basis, S, Su, Sv)
     Suu = np.einsum("nk,nkd->nd", basis.wuu, Xc)
     Suv = np.einsum("nk,nkd->nd", basis.wuv, Xc)
     Svv = np.einsum("nk,nkd->nd", basis.wvv, Xc)
-    return SurfaceSample(basis.w, basis.wu, basis.wv, S, Su, Sv, Suu, Suv, Svv)
+    return SurfaceSample(basis, S, Su, Sv, Suu, Suv, Svv)
 
 
 def data_term(points: np.ndarray, surf: SurfaceSample, *, length_unit: float, sigma: float, kernel: str,
@@ -150,7 +149,7 @@ def data_term(points: np.ndarray, surf: SurfaceSample, *, length_unit: float, si
         return r, None, None
     # The exact derivative of the square-rooted robust residual (Triggs et al. 1999).
     Mrob = sd * robust_jacobian(g, dg, e)
-    JX = -L * Mrob[:, :, None, :] * surf.w[:, None, :, None]  # (n, 3, K, 3)
+    JX = -L * Mrob[:, :, None, :] * surf.basis.w[:, None, :, None]  # (n, 3, K, 3)
     Juv = -L * np.einsum("nrc,ncj->nrj", Mrob, np.stack([surf.Su, surf.Sv], axis=2))
     return r, JX, Juv
 
@@ -186,7 +185,8 @@ def normal_term(normals: np.ndarray, surf: SurfaceSample, *, weight: float, jaco
     Juv = -sn * np.einsum("nrc,ncj->nrj", Pn, np.stack([dcu, dcv], axis=2))
     Gu = -Pn @ kin.skew(surf.Sv)
     Gv = Pn @ kin.skew(surf.Su)
-    JX = -sn * (Gu[:, :, None, :] * surf.wu[:, None, :, None] + Gv[:, :, None, :] * surf.wv[:, None, :, None])
+    b = surf.basis
+    JX = -sn * (Gu[:, :, None, :] * b.wu[:, None, :, None] + Gv[:, :, None, :] * b.wv[:, None, :, None])
     return r, JX, Juv
 
 

@@ -36,6 +36,17 @@ def surface():
     return em, face, uv, X
 
 
+def _by_point(J, R):
+    """Per-point blocks J (n, R, K, 3) (of one point's rows on its own support) or
+    (n, R, 2) (on its own patch coordinates) laid out as the dense (n R, n K 3) or
+    (n R, n 2) matrix that differences over all the supports' entries give."""
+    n, w = J.shape[0], int(np.prod(J.shape[2:]))
+    out = np.zeros((n * R, n * w))
+    for p in range(n):
+        out[R * p:R * (p + 1), w * p:w * (p + 1)] = J[p].reshape(R, w)
+    return out
+
+
 def _at(em, face, uv, X, second=True):
     b = en.surface_basis(em, face, uv, second=True)
     return b, sample_surface(b, X[b.cols], second=second)
@@ -58,21 +69,13 @@ def test_data_term_is_the_robust_point_residual_with_exact_derivatives(surface, 
         return data_term(pts, sample_surface(b, xc), **kw)[0]
 
     num = _fd(of_x, Xc, 1e-7)  # (n*3, n*K*3): each row depends on its own support only
-    n, K = b.cols.shape
-    ana = np.zeros_like(num)
-    for p in range(n):
-        for rr in range(3):
-            ana[3 * p + rr, (p * K * 3):((p + 1) * K * 3)] = JX[p, rr].ravel()
-    np.testing.assert_allclose(ana, num, atol=1e-6 * np.abs(num).max())
+    np.testing.assert_allclose(_by_point(JX, 3), num, atol=1e-6 * np.abs(num).max())
 
     def of_uv(u):
         return data_term(pts, _at(em, face, u, X)[1], **kw)[0]
 
     num = _fd(of_uv, uv, 1e-7)
-    ana = np.zeros_like(num)
-    for p in range(n):
-        ana[3 * p:3 * p + 3, 2 * p:2 * p + 2] = Juv[p]
-    np.testing.assert_allclose(ana, num, atol=1e-6 * np.abs(num).max())
+    np.testing.assert_allclose(_by_point(Juv, 3), num, atol=1e-6 * np.abs(num).max())
 
 
 def test_normal_term_is_the_unit_normal_residual_with_exact_derivatives(surface):
@@ -84,26 +87,18 @@ def test_normal_term_is_the_unit_normal_residual_with_exact_derivatives(surface)
     r, JX, Juv = normal_term(obs, s, weight=0.1)
     c = np.cross(s.Su, s.Sv)
     np.testing.assert_allclose(r, np.sqrt(0.1) * (obs - c / np.linalg.norm(c, axis=1, keepdims=True)), rtol=1e-12)
-    n, K = b.cols.shape
 
     def of_x(xc):
         return normal_term(obs, sample_surface(b, xc, second=True), weight=0.1, jacobian=False)[0]
 
     num = _fd(of_x, X[b.cols], 1e-7)
-    ana = np.zeros_like(num)
-    for p in range(n):
-        for rr in range(3):
-            ana[3 * p + rr, (p * K * 3):((p + 1) * K * 3)] = JX[p, rr].ravel()
-    np.testing.assert_allclose(ana, num, atol=1e-6 * np.abs(num).max())
+    np.testing.assert_allclose(_by_point(JX, 3), num, atol=1e-6 * np.abs(num).max())
 
     def of_uv(u):
         return normal_term(obs, _at(em, face, u, X)[1], weight=0.1, jacobian=False)[0]
 
     num = _fd(of_uv, uv, 1e-7)
-    ana = np.zeros_like(num)
-    for p in range(n):
-        ana[3 * p:3 * p + 3, 2 * p:2 * p + 2] = Juv[p]
-    np.testing.assert_allclose(ana, num, atol=1e-6 * np.abs(num).max())
+    np.testing.assert_allclose(_by_point(Juv, 3), num, atol=1e-6 * np.abs(num).max())
     # Without second derivatives there is no Jacobian to give.
     with pytest.raises(ValueError, match="second derivatives"):
         normal_term(obs, sample_surface(b, X[b.cols], second=False), weight=0.1)
