@@ -8,7 +8,9 @@ same mesh, one BVH build alone; it prints their medians and ratio at the fitter'
 default resolution (stride 4: 160x120 for 640x480) and at full resolution, for a
 frame-iteration that rebuilds the BVH and for one that keeps it (the fitter rebuilds
 only when the surface moved by more than ``rebuild_px``), and the mean
-frame-iteration of a short fit, which mixes the two as the fitter does.
+frame-iteration of short fits, which mix the two as the fitter does (one frame, from
+starts drawn about the truth as far as the refinement moves a correspondence fit's
+poses: :data:`SHORT_FIT_START_SD`).
 
 ``ahs bench fit`` times a whole personalisation fit, as ``ahs fit`` runs it
 (:func:`ahs.fit.run.run_fit`, the fitter's default configuration unless ``--config`` /
@@ -33,9 +35,9 @@ first), fits each and reads the fit's ``result.json``:
   does not), ``render_evaluate_s`` / ``render_solve_s``;
 * the render stage's frame-iteration in the fit's own LM iterations (its start's
   renders are set-up), in milliseconds and in BVH builds of the same mesh timed after
-  the fit, and the share of its renders that rebuilt the BVH: ``ahs bench render``
-  measures the same from a synthetic start (every joint 2 degrees off), whose larger
-  steps rebuild at almost every iteration;
+  the fit, and the share of its renders that rebuilt the BVH (``ahs bench render``
+  measures the same on short one-frame fits from starts drawn like the refinement's,
+  :data:`SHORT_FIT_START_SD`);
 * the accuracy against the truth (``metrics.gt``): rest-model and posed-surface
   errors, bone lengths, the best-scaled template's rest error and whether the fit
   beats it.
@@ -169,8 +171,9 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
                   f"with a BVH rebuild ({row['ratio']:.2f} builds), {row['frame_iteration_kept_bvh_ms']:.1f} ms "
                   f"keeping it ({row['ratio_kept_bvh']:.2f} builds); one BVH build {row['bvh_build_ms']:.1f} ms",
                   flush=True)
-            print(f"ahs bench render: {row['resolution']:>9} in a fit ({row['fit_iterations']} LM iterations from "
-                  f"a perturbed start, {row['fit_frame_evaluations']} frame evaluations, "
+            print(f"ahs bench render: {row['resolution']:>9} in a fit ({row['fit_runs']} short fits, "
+                  f"{row['fit_iterations']} LM iterations from starts like the refinement's, "
+                  f"{row['fit_frame_evaluations']} frame evaluations, "
                   f"{100 * row['fit_rebuild_fraction']:.0f}% of renders rebuilt the BVH): frame-iteration "
                   f"{row['fit_frame_iteration_ms']:.1f} ms = {row['ratio_in_fit']:.2f} BVH builds", flush=True)
     return {"device": _device(variant), "variant": variant, "threads": int(dr.thread_count()),
@@ -178,39 +181,59 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
             "repeats": repeats, "rows": rows}
 
 
+#: The start of ``ahs bench render``'s short fits: the truth with every joint angle and
+#: the global translation perturbed by normal draws of these sds (radians, metres).
+#: Their medians (0.87 degrees, 0.70 mm) are the median changes that the refinement made
+#: to the correspondence fit's joint angles and translations on ``ahs bench fit``'s 15
+#: frames: what the render stage starts from in a ``both`` fit.
+SHORT_FIT_START_SD = (0.0225, 0.00104)
+#: Short fits averaged (each from its own draw of the start): one draw's rebuild share
+#: ranged 0.55-1.0 over four draws of the same size.
+SHORT_FITS = 3
+
+
 def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any]:
-    """Mean cost per frame-iteration of a short render-and-compare fit (one frame; start:
-    the truth with every joint off by ~2 degrees and 3 mm of translation).  Below the
-    coarse stride the fitter works coarse to fine: the timed stage is the fine one,
-    started where the coarse stage converged (as :meth:`RenderFitter.fit` does)."""
+    """Mean cost per frame-iteration of short render-and-compare fits (one frame, 10 LM
+    iterations; :data:`SHORT_FITS` starts drawn about the truth with
+    :data:`SHORT_FIT_START_SD`).  Below the coarse stride the fitter works coarse to
+    fine: the timed stage is the fine one, started where the coarse stage converged (as
+    :meth:`RenderFitter.fit` does)."""
     from ahs.fit.render import RenderConfig, RenderFitter
     from ahs.fit.render_energy import RenderEnergyConfig
     from ahs.fit.types import FitParams
 
-    th = truth.theta.copy()
-    th[:, 6:] += rng.normal(0, 0.035, th[:, 6:].shape)
-    th[:, 3:6] += rng.normal(0, 0.003, th[:, 3:6].shape)
-    start = FitParams(truth.core, truth.kappa, th, truth.instance)
     cfg = RenderConfig(iterations=10, jacobian=jacobian, energy=RenderEnergyConfig(stride=stride, level=level))
-    if 0 < cfg.coarse_stride and stride < cfg.coarse_stride:
-        import dataclasses
+    its = frame_its = evaluations = renders = rebuilds = 0
+    frame_s = 0.0
+    for _ in range(SHORT_FITS):
+        th = truth.theta.copy()
+        th[:, 6:] += rng.normal(0, SHORT_FIT_START_SD[0], th[:, 6:].shape)
+        th[:, 3:6] += rng.normal(0, SHORT_FIT_START_SD[1], th[:, 3:6].shape)
+        start = FitParams(truth.core, truth.kappa, th, truth.instance)
+        if 0 < cfg.coarse_stride and stride < cfg.coarse_stride:
+            import dataclasses
 
-        coarse = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, stride=cfg.coarse_stride))
-        start = RenderFitter(coarse).fit(model, data, start).params
-    fitter = RenderFitter(cfg)
-    prob = fitter.problem(model, data, start)
-    # The start's render and BVH build are set-up, not iterations: render it once, then
-    # count only what the LM iterations add (the start's Jacobian is recounted).
-    prob.evaluate(prob.initial_state(start), False)
-    prob.counters.update({k: type(v)(0) for k, v in prob.counters.items()})
-    out = fitter.fit_problem(prob, start)
-    c = prob.counters
-    its = max(int(out.extra["render"]["iterations"]), 1)
+            coarse = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, stride=cfg.coarse_stride))
+            start = RenderFitter(coarse).fit(model, data, start).params
+        fitter = RenderFitter(cfg)
+        prob = fitter.problem(model, data, start)
+        # The start's render and BVH build are set-up, not iterations: render it once,
+        # then count only what the LM iterations add (the start's Jacobian is recounted).
+        prob.evaluate(prob.initial_state(start), False)
+        prob.counters.update({k: type(v)(0) for k, v in prob.counters.items()})
+        out = fitter.fit_problem(prob, start)
+        c = prob.counters
+        n = max(int(out.extra["render"]["iterations"]), 1)
+        its += n
+        frame_its += n * prob.F
+        evaluations += int(c["frame_evaluations"])
+        renders += int(c["renders"])
+        rebuilds += int(c["rebuilds"])
+        frame_s += float(c["frame_s"])
     # A frame-iteration: all the work on one frame in one LM iteration (the trial
     # evaluation, and the Jacobian evaluation after an accepted step).
-    return {"fit_iterations": its, "fit_frame_evaluations": int(c["frame_evaluations"]),
-            "fit_rebuild_fraction": c["rebuilds"] / max(c["renders"], 1),
-            "fit_frame_iteration_ms": 1e3 * c["frame_s"] / (its * prob.F)}
+    return {"fit_iterations": its, "fit_runs": SHORT_FITS, "fit_frame_evaluations": evaluations,
+            "fit_rebuild_fraction": rebuilds / max(renders, 1), "fit_frame_iteration_ms": 1e3 * frame_s / frame_its}
 
 
 def _device(variant: str) -> str:

@@ -16,6 +16,10 @@ def test_bench_render_reports_frame_iterations_and_bvh_builds(tmp_path):
         assert row[key] > 0, key
     assert row["ratio"] == row["frame_iteration_ms"] / row["bvh_build_ms"]
     assert 0 <= row["fit_rebuild_fraction"] <= 1 and row["kept_bvh"] >= 1
+    # Several short fits, each of at least one iteration and one evaluation per iteration.
+    from ahs.bench import SHORT_FITS
+
+    assert row["fit_runs"] == SHORT_FITS and SHORT_FITS <= row["fit_iterations"] <= row["fit_frame_evaluations"]
     json.dumps(res, allow_nan=False)
 
 
