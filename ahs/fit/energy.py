@@ -160,7 +160,8 @@ scale      W (kappa - 1) (:func:`scale_prior_root`), a Gaussian prior about the
            training subjects 100-105 (correspondence fits; reference bone MAE 1.70 mm
            and the slope -0.71 in every case): a digit-shared prior
            (``scale_digit_share`` 0.59: 1.74 mm), lambda_skeleton 5 and 50 (1.71, 1.73
-           mm), no stopping rule (the shape stage ran 23-43 iterations, not 15: 1.70
+           mm; 0.05 and 0.005 gave 1.703 mm, the same as 0.5 to the micrometre: below
+           the supplement's weight the skeleton term decides nothing), no stopping rule (the shape stage ran 23-43 iterations, not 15: 1.70
            mm), no instance meshes (1.70 mm), a lighter core L2 (``lambda_core_l2`` 50
            and 20: 1.75, 1.79 mm).
            The signed bias (fitted bones +0.75 mm on average there) follows the
