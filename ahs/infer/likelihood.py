@@ -18,6 +18,37 @@ rho`` is a proper robust likelihood) and both tempered by ``T`` (below):
     missed points, silhouette) of the shape posed at the fitted poses, rendered for
     every evaluation (exact, far slower: one BVH build per frame per evaluation).
 
+Poses: fixed or profiled
+------------------------
+By default (``poses = "fixed"``) the poses are held at the fit, so the posterior
+knows nothing of how a pose could have taken up a change of shape (a longer finger
+seen as a more bent one).  ``poses = "profiled"`` (points likelihood only) lets every
+frame's pose ``theta_f`` follow the shape: linearised about the fit, with the
+residuals' pose Jacobian ``J_theta`` (analytic, through the skinning) and the
+Gauss-Newton weights ``W`` of the robust kernel at the fit, the best pose change for
+``z`` is ``d theta = -K^-1 J_theta^T W J z`` with ``K = J_theta^T W J_theta + Lambda``,
+``Lambda = 2 J_p^T J_p`` the fitter's pose prior and limits at the fit
+(:func:`ahs.fit.priors.pose_prior_term`, the supplement's weights as the fitter has
+them; the motion term, which couples frames, is left out).  The likelihood is then
+``-T sum w rho(r0 + P J z) - |J_p d theta|^2`` with ``P = I - J_theta K^-1 J_theta^T W``:
+the profile likelihood over the poses.  For a Gaussian kernel it is exactly the
+Laplace marginal (its Hessian is the Schur complement of the pose blocks of the joint
+(z, theta) Gauss-Newton Hessian; tests check it).  The fit stays its mode: the
+profile's own shift of r0 (the likelihood's data term is not the fitter's, so the fit
+is not exactly its optimum over the poses) is left out.
+
+Measured on the uncertainty study's 24 held-out ``both`` fits (Laplace posteriors,
+3000 draws each; evaluation only, nothing tuned on them): profiling the poses widens
+the median 90 % half-width of the bone lengths from 0.29 to 0.50 mm (reference
+simulator) and from 0.19 to 0.43 mm (template simulator), and the posterior's own 90 %
+intervals then hold 22 % and 45 % of the true lengths instead of 12 % and 19 %, with the
+posterior means' errors unchanged (1.58 / 1.57 and 0.68 / 0.71 mm).  The rest of the
+gap to 90 % is the fit's error that no pose explains (the discrepancy that
+:mod:`ahs.infer.calibration` learns).  ``fixed`` stays the default, because the
+shipped calibrations were learnt on fixed-pose posteriors; with the calibration the
+two differ little, since the discrepancy sd (about 1.9 mm) dominates either
+posterior sd.
+
 Temperature (correlated pixels)
 -------------------------------
 Depth pixels are not independent: the sensor's lateral noise and the smooth surface
@@ -37,9 +68,13 @@ import numpy as np
 
 from ahs.fit.types import LIKELIHOOD_KINDS, FitData
 from ahs.infer.shape_space import ShapeSpace
+from ahs.model import kinematics as kin
 from ahs.model import loop
 
-__all__ = ["LikelihoodConfig", "PointLikelihood", "RenderLikelihood", "make_likelihood"]
+__all__ = ["LikelihoodConfig", "PointLikelihood", "RenderLikelihood", "make_likelihood", "POSE_TREATMENTS"]
+
+#: How the likelihood treats the poses (:attr:`LikelihoodConfig.poses`).
+POSE_TREATMENTS = ("fixed", "profiled")
 
 
 @dataclass(frozen=True)
@@ -56,6 +91,8 @@ class LikelihoodConfig:
             likelihood's cost is proportional.
         render_stride: pixel stride of the render likelihood.
         fd_step: step of the finite differences that linearise the points likelihood.
+        poses: "fixed" (the fitted poses) or "profiled" (each frame's pose follows
+            the shape; points likelihood only; see the module docstring).
     """
 
     kind: str = "points"
@@ -65,10 +102,15 @@ class LikelihoodConfig:
     frames: int = 0
     render_stride: int = 8
     fd_step: float = 1e-4
+    poses: str = "fixed"
 
     def __post_init__(self) -> None:
         if self.kind not in LIKELIHOOD_KINDS:
             raise ValueError(f"likelihood kind must be one of {', '.join(LIKELIHOOD_KINDS)}, got {self.kind!r}")
+        if self.poses not in POSE_TREATMENTS:
+            raise ValueError(f"likelihood poses must be one of {', '.join(POSE_TREATMENTS)}, got {self.poses!r}")
+        if self.poses == "profiled" and self.kind != "points":
+            raise ValueError("likelihood poses = 'profiled' needs kind = 'points'")
         if not (self.sigma > 0 and self.temperature > 0 and self.points_equivalent > 0 and self.fd_step > 0):
             raise ValueError("sigma, temperature, points_equivalent and fd_step must be positive")
         if self.frames < 0 or self.render_stride < 1:
@@ -100,8 +142,16 @@ class PointLikelihood:
         L = 100.0  # cm per metre, as the fitters' residuals
         z0 = np.zeros(space.ndim)
         h = cfg.fd_step
-        r0, J, H2, wts = [], [], [], []
+        r0, J, H2, wts, quads = [], [], [], [], []
         self.frame_ids = _frames(data.n_frames, cfg.frames)
+        profiled = cfg.poses == "profiled"
+        if profiled:
+            from ahs.fit.energy import EnergyConfig
+            from ahs.fit.priors import pose_prior_term
+            from ahs.model.pose_prior import hand_limits
+
+            ecfg = EnergyConfig()
+            limits = hand_limits(model.template.bone_names, model.handedness)
         for f in self.frame_ids:
             fr = data.frames[f]
             X = space.posed_control(z0, f)
@@ -121,12 +171,29 @@ class PointLikelihood:
                 rm = L * np.sum(n * (fr.points - Sm), axis=1)
                 cols.append((rp - rm) / (2 * h))
                 second.append((rp - 2 * base + rm) / (h * h))
+            Jf = np.stack(cols, axis=1)
+            wf = np.full(len(base), cfg.points_equivalent / max(len(base), 1))
+            quad = np.zeros((space.ndim, space.ndim))
+            if profiled:
+                Jt = L * self.pose_jacobian(f, B, n)  # (N_f, P): d r / d theta_f
+                wgn = cfg.temperature * wf * 2.0 / (cfg.sigma ** 2 + base * base)
+                _, Jp = pose_prior_term(limits, space.fit.theta[f][None], ecfg.lambda_prior, ecfg.limits_weight)
+                Jp = Jp.toarray()
+                K = (Jt * wgn[:, None]).T @ Jt + 2.0 * Jp.T @ Jp
+                D = -np.linalg.solve(K, (Jt * wgn[:, None]).T @ Jf)  # (P, d): d theta per unit z
+                Jf = Jf + Jt @ D  # P J
+                JpD = Jp @ D
+                quad = JpD.T @ JpD  # the pose prior's share: |J_p d theta|^2 = z^T quad z
             r0.append(base)
-            J.append(np.stack(cols, axis=1))
+            J.append(Jf)
             H2.append(np.stack(second, axis=1))
-            wts.append(np.full(len(base), cfg.points_equivalent / max(len(base), 1)))
+            wts.append(wf)
+            quads.append(quad)
         self.r0 = np.concatenate(r0)  # (N,)
         self.J = np.concatenate(J)  # (N, d)
+        #: (F', d, d) per likelihood frame, the pose prior's quadratic (zeros with fixed poses).
+        self.pose_quad = np.stack(quads)
+        self._quad = self.pose_quad.sum(axis=0)
         self.second = np.concatenate(H2)  # (N, d) diagonal second derivatives (for the error check)
         self.w = np.concatenate(wts)  # (N,)
         #: (F' + 1,) where each likelihood frame's rows start in r0 / J / w (its points).
@@ -140,11 +207,27 @@ class PointLikelihood:
         """(n, N) residuals (cm) for Z (n, d)."""
         return self.r0[None, :] + np.atleast_2d(Z) @ self.J.T
 
+    def pose_jacobian(self, f: int, B, normals: np.ndarray) -> np.ndarray:
+        """(N_f, P) derivative of frame f's point-to-plane residuals (metres) with respect
+        to its pose ``theta_f``, at the fit: ``-n_n^T B_n dX/dtheta`` through the
+        skinning (the instance offsets do not move with the pose)."""
+        space = self.space
+        z0 = np.zeros(space.ndim)
+        pv = kin.pose_vertices(space.model.skeleton, space.model.template.weights, space.core(z0),
+                               space.fit.theta[f], space.kappa(z0), jacobian=True)
+        M, _, P = pv.d_theta.shape
+        BX = np.asarray(B @ pv.d_theta.reshape(M, 3 * P)).reshape(-1, 3, P)
+        return -np.einsum("nd,ndp->np", normals, BX)
+
     def log_likelihood(self, Z: np.ndarray) -> np.ndarray:
         """(n,) log-likelihood of Z (n, d)."""
+        Z = np.atleast_2d(Z)
         R = self.residuals(Z)
         x = (R / self.cfg.sigma) ** 2
-        return -self.cfg.temperature * (np.log1p(x) @ self.w)
+        out = -self.cfg.temperature * (np.log1p(x) @ self.w)
+        if self.cfg.poses == "profiled":
+            out = out - np.einsum("nd,de,ne->n", Z, self._quad, Z)
+        return out
 
     def log_likelihood_frames(self, Z: np.ndarray, chunk: int = 2048) -> np.ndarray:
         """(n, F') each likelihood frame's share of :meth:`log_likelihood` (they sum to
@@ -156,6 +239,9 @@ class PointLikelihood:
             x = (self.residuals(Z[a:a + chunk]) / self.cfg.sigma) ** 2
             per_point = np.log1p(x) * self.w
             out[a:a + chunk] = -self.cfg.temperature * np.add.reduceat(per_point, self.frame_starts[:-1], axis=1)
+            if self.cfg.poses == "profiled":
+                Zc = Z[a:a + chunk]
+                out[a:a + chunk] -= np.einsum("nd,fde,ne->nf", Zc, self.pose_quad, Zc)
         return out
 
     def gauss_newton(self, z: np.ndarray) -> np.ndarray:
@@ -163,7 +249,7 @@ class PointLikelihood:
         r = self.residuals(z)[0]
         s2 = self.cfg.sigma ** 2
         wt = self.cfg.temperature * self.w * 2.0 / (s2 + r * r)  # d2/dr2 of log(1 + r^2/s2), GN part
-        return (self.J * wt[:, None]).T @ self.J
+        return (self.J * wt[:, None]).T @ self.J + 2.0 * self._quad
 
     def linearisation_error(self, z: np.ndarray) -> float:
         """Largest second-order residual change at z relative to the first-order one."""

@@ -136,7 +136,7 @@ def _inference_data(run: Any, diag: Any, flat: np.ndarray, lengths: np.ndarray, 
                       "description": f"natural log of the factor on {PARAMETER_MEANING[name]}, relative to the "
                                      "fit (0 is the fitted hand)"} for name in NAMES}
     attrs = {"created_by": f"ahs {__version__}", "fit": str(fit.path), "likelihood": cfg.likelihood.kind,
-             "temperature": float(cfg.likelihood.temperature),
+             "temperature": float(cfg.likelihood.temperature), "poses": cfg.likelihood.poses,
              "prior": "independent Gaussians on the group log-factors (ahs.infer.shape_space)",
              "frames": json.dumps(stems)}
     return to_inference_data(run, diag, NAMES, parameter_attrs=meaning, derived=derived, log_likelihood=ll,
@@ -347,7 +347,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     model = load_hand(fit.handedness, fit.config.get("model", {}).get("surface", "loop"))
     space = ShapeSpace.around(model, fit.params)
     _log(f"{fit.path}: {data.n_frames} frames, {len(NAMES)} shape parameters, {cfg.likelihood.kind} likelihood, "
-         f"temperature {cfg.likelihood.temperature:g}", quiet)
+         f"temperature {cfg.likelihood.temperature:g}, {cfg.likelihood.poses} poses", quiet)
     lik = make_likelihood(space, data, cfg.likelihood)
 
     def log_post(Z: np.ndarray) -> np.ndarray:
@@ -419,7 +419,7 @@ def _run_posterior(fit: Any, seq: Path, out: Path, cfg: PosteriorConfig, quiet: 
     doc["map"] = z_map.tolist()
     doc["names"] = list(NAMES)
     doc["likelihood"] = {"kind": cfg.likelihood.kind, "temperature": cfg.likelihood.temperature,
-                         "frames": [fit.stems[f] for f in lik.frame_ids]}
+                         "poses": cfg.likelihood.poses, "frames": [fit.stems[f] for f in lik.frame_ids]}
     if hasattr(lik, "linearisation_error"):
         doc["likelihood"]["linearisation_error_at_3sd"] = lik.linearisation_error(3 * sd_l)
     doc["timings"] = {"setup_s": t1 - t0, "map_laplace_s": t2 - t1, "sampling_s": t3 - t2}

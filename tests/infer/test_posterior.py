@@ -112,6 +112,7 @@ def test_ahs_sample_writes_the_posterior_and_resumes(case, capsys):
     doc = json.loads((post / "summary.json").read_text())
     assert set(doc["parameters"]) == set(NAMES)
     assert doc["iterations"] == 150 and doc["walkers"] == 16
+    assert doc["likelihood"]["kind"] == "points" and doc["likelihood"]["poses"] == "fixed"  # what was sampled
     for q in doc["quantities"].values():
         assert q["mcmc"]["q05"] <= q["mcmc"]["q50"] <= q["mcmc"]["q95"]
         assert q["laplace"]["sd"] > 0 and "truth" in q and isinstance(q["mcmc"]["in90"], bool)
