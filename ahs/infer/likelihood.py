@@ -37,17 +37,19 @@ Laplace marginal (its Hessian is the Schur complement of the pose blocks of the 
 profile's own shift of r0 (the likelihood's data term is not the fitter's, so the fit
 is not exactly its optimum over the poses) is left out.
 
-Measured on the uncertainty study's 24 held-out ``both`` fits (Laplace posteriors,
-3000 draws each; evaluation only, nothing tuned on them): profiling the poses widens
-the median 90 % half-width of the bone lengths from 0.29 to 0.50 mm (reference
-simulator) and from 0.19 to 0.43 mm (template simulator), and the posterior's own 90 %
-intervals then hold 22 % and 45 % of the true lengths instead of 12 % and 19 %, with the
-posterior means' errors unchanged (1.58 / 1.57 and 0.68 / 0.71 mm).  The rest of the
-gap to 90 % is the fit's error that no pose explains (the discrepancy that
-:mod:`ahs.infer.calibration` learns).  ``fixed`` stays the default, because the
-shipped calibrations were learnt on fixed-pose posteriors; with the calibration the
-two differ little, since the discrepancy sd (about 1.9 mm) dominates either
-posterior sd.
+Measured by the uncertainty study (``experiments/uncertainty_study.toml``, its 12
+held-out subjects, 48 MCMC posteriors; run again with ``--set
+sample.likelihood.poses=profiled``; evaluation only, nothing tuned on it): for the
+``both`` fits the median 90 % half-width of the bone lengths goes from 0.24 to 0.47 mm,
+and the posterior's own 90 % intervals hold 34 % of the true lengths instead of 15 %
+(reference simulator 12 -> 22 %, template 18 -> 45 %; the derived digit and palm
+lengths 35 -> 58 %).  The rest of the gap to 90 % is the fit's error that no pose
+explains (the discrepancy that :mod:`ahs.infer.calibration` learns).  With the shipped
+calibration the two treatments differ little, since the discrepancy sd (about 1.9 mm)
+dominates either posterior sd: 90 % coverage 94 % both ways, 50 % coverage 60 -> 59 %
+(reference 43 -> 47 %, template 77 -> 70 %), median half-width 3.10 -> 3.12 mm, the
+derived lengths' interval score 10.3 -> 9.4.  ``fixed`` stays the default, because
+the shipped calibrations were learnt on fixed-pose posteriors.
 
 Temperature (correlated pixels)
 -------------------------------
