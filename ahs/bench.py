@@ -198,6 +198,8 @@ def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any
     :data:`SHORT_FIT_START_SD`).  Below the coarse stride the fitter works coarse to
     fine: the timed stage is the fine one, started where the coarse stage converged (as
     :meth:`RenderFitter.fit` does)."""
+    import dataclasses
+
     from ahs.fit.render import RenderConfig, RenderFitter
     from ahs.fit.render_energy import RenderEnergyConfig
     from ahs.fit.types import FitParams
@@ -211,8 +213,6 @@ def _in_a_fit(model, data, truth, stride, level, jacobian, rng) -> dict[str, Any
         th[:, 3:6] += rng.normal(0, SHORT_FIT_START_SD[1], th[:, 3:6].shape)
         start = FitParams(truth.core, truth.kappa, th, truth.instance)
         if 0 < cfg.coarse_stride and stride < cfg.coarse_stride:
-            import dataclasses
-
             coarse = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, stride=cfg.coarse_stride))
             start = RenderFitter(coarse).fit(model, data, start).params
         fitter = RenderFitter(cfg)

@@ -904,7 +904,7 @@ class Problem:
         if sil is not None and bool(sil.usable[f]):
             r_f = np.zeros((len(em.m2d_w), 2))
             lists: tuple[list, list, list] = ([], [], [])
-            self._m2d_frame(f, posed, state, jacobian, r_f, *lists)
+            self._m2d_frame(f, posed, jacobian, r_f, *lists)
             out["m2d_r"], out["m2d"] = r_f, lists
         if len(idx) == 0:
             return out
@@ -966,7 +966,7 @@ class Problem:
             bv.append(np.matmul(JXf, posed.d_kappa[cols].reshape(n, 3 * K, self.S)))
         return bc, bv
 
-    def _m2d_frame(self, f: int, posed: Any, state: State, jacobian: bool, r_out: np.ndarray,
+    def _m2d_frame(self, f: int, posed: Any, jacobian: bool, r_out: np.ndarray,
                    rows: list, cols_out: list, vals: list) -> None:
         """Model-to-data rows of frame f (:func:`ahs.fit.data_terms.model_to_data_term`
         over the model's surface samples) into ``r_out`` ((n_samples, 2)) and, chained
