@@ -486,9 +486,9 @@ class CorrespondenceFitter:
         nrm = np.concatenate([fr.normals for fr in data.frames]).astype(np.float64)
         frame_of = np.concatenate([np.full(len(fr.points), f) for f, fr in enumerate(data.frames)]).astype(np.int64)
         F = data.n_frames
-        from ahs.fit.data import keyframe_gaps
+        from ahs.fit.data import motion_gaps
 
-        gaps = keyframe_gaps(data.stems)
+        gaps = motion_gaps(data)
         if init.theta.shape[0] != F:
             raise ValueError(f"init has {init.theta.shape[0]} poses for {F} frames")
         state = state_from_params(init, np.zeros(len(pts), np.int64), np.zeros((len(pts), 2)), cfg.use_instances,

@@ -43,8 +43,8 @@ from ahs.fit.types import FitData, FrameData
 from ahs.io.sequence import Sequence, natural_sorted, read_sequence
 from ahs.imaging.camera import normals_from_depth, points_from_depth
 
-__all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "flying_pixels",
-           "DEFAULT_HANDEDNESS", "MIN_POINTS", "FRAME_SELECTIONS"]
+__all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "motion_gaps",
+           "flying_pixels", "DEFAULT_HANDEDNESS", "MIN_POINTS", "FRAME_SELECTIONS", "MAX_STEP_M"]
 
 #: Handedness assumed when intrinsics.json says nothing.
 DEFAULT_HANDEDNESS = "left"
@@ -52,6 +52,9 @@ DEFAULT_HANDEDNESS = "left"
 MIN_POINTS = 100
 #: Which frames of a sequence a fit uses (``data.frames``, :func:`select_frames`).
 FRAME_SELECTIONS = ("all", "even", "odd")
+#: The most a hand's segmented points may move per video frame (metres, median point)
+#: before :func:`motion_gaps` stops the motion term tying the two keyframes together.
+MAX_STEP_M = 0.05
 
 
 def select_frames(seq: Sequence, frames: str = "all") -> tuple[Sequence, np.ndarray]:
@@ -350,3 +353,32 @@ def keyframe_gaps(stems: Seq[str]) -> np.ndarray:
         return np.ones(len(stems) - 1)
     d = np.diff(n)
     return d if np.all(d > 0) else np.ones(len(stems) - 1)
+
+
+def motion_gaps(data: FitData, max_step_m: float = MAX_STEP_M) -> np.ndarray:
+    """The motion term's gaps, (F - 1,): :func:`keyframe_gaps`, and ``inf`` (no tie)
+    between two keyframes whose segmented hands are too far apart to be one hand's
+    motion.
+
+    The supplement's motion term is quadratic and the data term robust, so one frame
+    whose segment is not the hand where the others are (the body behind it, a depth
+    image in another unit) would drag its neighbours to it: a frame of a 2-frame
+    sequence with its depth multiplied by 8 pulled the other frame 2.9 m off its own
+    data (E_d2m 2.9 m there, 0.47 mm with no motion term).  A jump of the hands'
+    median points of more than ``max_step_m`` per video frame between keyframes (1.5
+    m/s at 30 frames per second; a calibration motion is far slower) is taken for such
+    a frame; the two frames are then fitted without the tie (their shape is still
+    shared), and :func:`ahs.fit.run.run_fit` says so.
+
+    Args:
+        data: the fit's frames; the median of each frame's ``points`` is its place.
+        max_step_m: metres per video frame.
+    Returns:
+        (F - 1,) gaps in video frames, ``inf`` where the tie is cut.
+    """
+    gaps = keyframe_gaps(data.stems)
+    if len(gaps) == 0:
+        return gaps
+    centre = np.array([np.median(np.asarray(f.points, dtype=np.float64), axis=0) for f in data.frames])
+    step = np.linalg.norm(np.diff(centre, axis=0), axis=1)
+    return np.where(step > max_step_m * gaps, np.inf, gaps)

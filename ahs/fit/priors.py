@@ -76,7 +76,8 @@ def motion_term(theta: np.ndarray, units: np.ndarray, gaps: np.ndarray,
             the global translation).
         gaps: (F - 1,) video frames between consecutive keyframes (> 0): the
             supplement's weight is per video frame, so sparse keyframes are not pinned
-            together (:func:`ahs.fit.data.keyframe_gaps`).
+            together (:func:`ahs.fit.data.keyframe_gaps`); ``inf`` ties the two frames
+            not at all (:func:`ahs.fit.data.motion_gaps`).
         lambda_motion: the weight.
 
     Returns:

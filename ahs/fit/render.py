@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from ahs.fit.data import keyframe_gaps
+from ahs.fit.data import motion_gaps
 from ahs.fit.lm import LMConfig, minimise
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
 from ahs.fit.types import JACOBIANS, FitData, FitOutcome, FitParams
@@ -116,7 +116,7 @@ class RenderFitter:
         """The :class:`RenderProblem` this fitter minimises."""
         cfg = self.config
         return RenderProblem(model, data, init, cfg.energy, active=tuple(cfg.unknowns),
-                             frame_gaps=keyframe_gaps(data.stems))
+                             frame_gaps=motion_gaps(data))
 
     def fit(self, model: Any, data: FitData, init: FitParams) -> FitOutcome:
         """Refine ``init`` against the depth maps of ``data``.

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,8 @@ def run_fit(
 
         ensure_variant()  # a Dr.Jit that cannot run (old LLVM, no GPU) is one line before any work
     t1 = time.perf_counter()
+    for message in motion_warnings(data):
+        warnings.warn(message, stacklevel=2)
     first, record = _start_outcome(start, method, data, model) if start is not None else (None, None)
     which = "" if cfg.data.frames == "all" else f" ({cfg.data.frames} frames only)"
     _stage(f"read {seq.path}: {len(seq.stems)} frames {seq.intrinsics.width}x{seq.intrinsics.height}{which}; "
@@ -222,12 +225,62 @@ def run_fit(
         extra={**outcome.extra, "init": info},
     )
     write_fit(out, outcome, model, data, metrics)
+    for message in poor_fit_warnings(data, metrics):
+        warnings.warn(message, stacklevel=2)
     _stage(f"E_d2m {metrics['E_d2m_mm']:.2f} mm, E_m2d {metrics['E_m2d_px']:.2f} px; wrote {out}", quiet)
     changes, reasons = _evaluate(model, data, seq.path, outcome.params, stage_params, staged=bool(stages))
     if changes:
         update_result(out, changes, reasons)
         metrics = {**metrics, "gt": changes[("metrics", "gt")]}
     return metrics
+
+
+#: A frame is reported as poorly fitted (:func:`poor_fit_warnings`) when its E_d2m is
+#: above both this (mm) and :data:`POOR_FIT_RATIO` times the median of the other
+#: frames'.  Over the 3036 frames of the studies' fits (outputs of fit_comparison,
+#: personalisation and uncertainty_study) that names 8: four frames of render-only fits
+#: from the automatic start (4.9-6.7 mm against 1.8-2.5 mm) and one side view of
+#: reference subject 209 (3.1-3.6 mm against 0.7 mm), each a pose the fit got wrong.
+POOR_FIT_MM = 3.0
+POOR_FIT_RATIO = 2.5
+
+
+def motion_warnings(data: Any) -> list[str]:
+    """One line per pair of keyframes that the motion term does not tie
+    (:func:`ahs.fit.data.motion_gaps`: their hands are too far apart)."""
+    import numpy as np
+
+    from ahs.fit.data import keyframe_gaps, motion_gaps
+
+    gaps, cut = keyframe_gaps(data.stems), motion_gaps(data)
+    out = []
+    for i in np.flatnonzero(np.isinf(cut)):
+        a, b = data.frames[i], data.frames[i + 1]
+        d = float(np.linalg.norm(np.median(b.points, axis=0) - np.median(a.points, axis=0)))
+        far = f"{d:.2f} m" if d >= 1 else f"{100 * d:.0f} cm"
+        out.append(f"{Path(data.source) / (b.stem + '.png')}: the hand is {far} from where it is in "
+                   f"{a.stem}.png, {gaps[i]:g} video frame(s) before: too far for one motion, so the motion term "
+                   f"does not tie the two frames (one of them may show something else)")
+    return out
+
+
+def poor_fit_warnings(data: Any, metrics: dict[str, Any]) -> list[str]:
+    """One line per frame that the fitted model does not explain: its E_d2m above
+    :data:`POOR_FIT_MM` and :data:`POOR_FIT_RATIO` times the other frames' median
+    (a segment that is not the hand, or depth the sensor got wrong)."""
+    import numpy as np
+
+    per = {s: float(m["E_d2m_mm"]) for s, m in metrics.get("per_frame", {}).items()
+           if m.get("E_d2m_mm") is not None and np.isfinite(m["E_d2m_mm"])}
+    out = []
+    for stem, e in per.items():
+        others = [v for s, v in per.items() if s != stem]
+        ref = float(np.median(others)) if others else 0.0
+        if e > POOR_FIT_MM and e > POOR_FIT_RATIO * ref:
+            out.append(f"{Path(data.source) / (stem + '.png')}: the fitted hand is {e:.1f} mm from this frame's "
+                       f"hand points (the other frames {ref:.2f} mm): its pose may be wrong, or its segment not the "
+                       f"hand (masks/{stem}.png in the fit)")
+    return out
 
 
 #: The fitters each method runs, in order; each later one starts from the one before.

@@ -168,6 +168,48 @@ def test_keyframe_gaps_from_numeric_stems():
     assert keyframe_gaps(["000"]).shape == (0,)
 
 
+def _moved(data, offsets):
+    frames = tuple(dataclasses.replace(f, points=f.points + np.asarray(o, float)) for f, o in zip(data.frames, offsets))
+    return dataclasses.replace(data, frames=frames)
+
+
+def test_motion_gaps_cut_the_tie_only_where_the_hand_jumps(data):
+    from ahs.fit.data import MAX_STEP_M, keyframe_gaps, motion_gaps
+    from ahs.fit.run import motion_warnings
+
+    assert np.array_equal(motion_gaps(data), keyframe_gaps(data.stems))  # a simulated motion: no cut
+    assert motion_warnings(data) == []
+    # Frame 001 1.5 m behind the others: both of its ties are cut, nothing else.
+    far = _moved(data, [(0, 0, 0), (0, 0, 1.5), (0, 0, 0)])
+    assert np.array_equal(motion_gaps(far), [np.inf, np.inf])
+    lines = motion_warnings(far)
+    assert len(lines) == 2 and "001.png" in lines[0] and " 1.5" in lines[0] and "002.png" in lines[1]
+    # Just under the limit per video frame stays tied; with numeric stems 20 frames apart
+    # the same step is 20 times slower.
+    step = _moved(data, [(0, 0, 0), (0.95 * MAX_STEP_M, 0, 0), (0.95 * MAX_STEP_M, 0, 0)])
+    assert np.all(np.isfinite(motion_gaps(step)))
+    jump = _moved(data, [(0, 0, 0), (3 * MAX_STEP_M, 0, 0), (3 * MAX_STEP_M, 0, 0)])
+    assert np.isinf(motion_gaps(jump)[0]) and np.isfinite(motion_gaps(jump)[1])
+    sparse = dataclasses.replace(jump, frames=tuple(dataclasses.replace(f, stem=s)
+                                                    for f, s in zip(jump.frames, ("000", "020", "040"))))
+    assert np.array_equal(motion_gaps(sparse), [20, 20])
+
+
+def test_poorly_fitted_frames_are_named(data):
+    from ahs.fit.run import POOR_FIT_MM, poor_fit_warnings
+
+    def metrics(*e):
+        return {"per_frame": {s: {"E_d2m_mm": v} for s, v in zip(data.stems, e)}}
+
+    assert poor_fit_warnings(data, metrics(0.5, 0.6, 0.7)) == []
+    lines = poor_fit_warnings(data, metrics(0.5, 12.0, 0.7))
+    assert len(lines) == 1 and "001.png" in lines[0] and "12.0 mm" in lines[0] and "0.60 mm" in lines[0]
+    # Above the others' median but under the floor (or the other way round): not named.
+    assert poor_fit_warnings(data, metrics(0.5, 0.9 * POOR_FIT_MM, 0.5)) == []
+    assert poor_fit_warnings(data, metrics(4.0, 5.0, 4.5)) == []
+    assert poor_fit_warnings(data, metrics(0.5, float("nan"), None)) == []
+
+
 def test_flying_pixels_are_flagged_and_the_surface_is_kept(rng):
     from ahs.fit.data import flying_pixels
 

@@ -53,6 +53,14 @@ def test_motion_term_scales_by_the_gap_and_is_exactly_linear(rng):
         motion_term(theta, units, np.array([1.0, 0.0, 1.0]), 300.0)
 
 
+def test_an_infinite_gap_unties_two_frames_and_only_them(rng):
+    theta = rng.standard_normal((3, 9))
+    units = np.ones(9)
+    r, J = motion_term(theta, units, np.array([np.inf, 2.0]), 300.0)
+    assert np.all(r[:9] == 0.0) and np.all(J[:9].toarray() == 0.0)
+    np.testing.assert_allclose(r[9:], np.sqrt(300.0) * (theta[2] - theta[1]) / 2.0)
+
+
 def test_scale_term_is_the_documented_gaussian(hand, rng):
     em = en.EnergyModel.from_hand(hand)
     W = en.scale_prior_root(em.bone_digit, 1000.0, 1000.0, 0.59, lambda_width=500.0)
