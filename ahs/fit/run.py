@@ -267,12 +267,21 @@ def motion_warnings(data: Any) -> list[str]:
 def poor_fit_warnings(data: Any, metrics: dict[str, Any]) -> list[str]:
     """One line per frame that the fitted model does not explain: its E_d2m above
     :data:`POOR_FIT_MM` and :data:`POOR_FIT_RATIO` times the other frames' median
-    (a segment that is not the hand, or depth the sensor got wrong)."""
+    (a pose the fit got wrong, a segment that is not the hand); and first one line for
+    the sequence when the median frame is above :data:`POOR_FIT_MM` (measured: depth
+    in the wrong unit, 8 or 0.1 times the true one, gave 4.1 and 4.3 mm with a hand of
+    normal size fitted to part of the data; of the studies' 246 fits, two render-only
+    fits from the automatic start, 3.1 and 3.3 mm)."""
     import numpy as np
 
     per = {s: float(m["E_d2m_mm"]) for s, m in metrics.get("per_frame", {}).items()
            if m.get("E_d2m_mm") is not None and np.isfinite(m["E_d2m_mm"])}
     out = []
+    typical = float(np.median(list(per.values()))) if per else 0.0
+    if typical > POOR_FIT_MM:
+        out.append(f"{data.source}: the fitted hand is {typical:.1f} mm from the hand points (median over the "
+                   f"frames; fits that explain their data: 0.5-2 mm): check depth_unit_mm and the camera in "
+                   f"intrinsics.json, the handedness, and the masks in the fit")
     for stem, e in per.items():
         others = [v for s, v in per.items() if s != stem]
         ref = float(np.median(others)) if others else 0.0

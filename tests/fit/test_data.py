@@ -204,9 +204,10 @@ def test_poorly_fitted_frames_are_named(data):
     assert poor_fit_warnings(data, metrics(0.5, 0.6, 0.7)) == []
     lines = poor_fit_warnings(data, metrics(0.5, 12.0, 0.7))
     assert len(lines) == 1 and "001.png" in lines[0] and "12.0 mm" in lines[0] and "0.60 mm" in lines[0]
-    # Above the others' median but under the floor (or the other way round): not named.
+    # Above the others' median but under the floor: not named.
     assert poor_fit_warnings(data, metrics(0.5, 0.9 * POOR_FIT_MM, 0.5)) == []
-    assert poor_fit_warnings(data, metrics(4.0, 5.0, 4.5)) == []
+    lines = poor_fit_warnings(data, metrics(4.0, 5.0, 4.5))  # every frame: the sequence is named once
+    assert len(lines) == 1 and lines[0].startswith(data.source) and "4.5 mm" in lines[0] and "depth_unit_mm" in lines[0]
     assert poor_fit_warnings(data, metrics(0.5, float("nan"), None)) == []
 
 
