@@ -40,7 +40,7 @@ import numpy.typing as npt
 from ahs.errors import InputError
 from ahs.fit import forked
 from ahs.fit.types import FitData, FrameData
-from ahs.io.sequence import Sequence, natural_sorted, read_sequence
+from ahs.io.sequence import Sequence, frame_numbers, natural_sorted, read_sequence
 from ahs.imaging.camera import normals_from_depth, points_from_depth
 
 __all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "motion_gaps",
@@ -340,19 +340,16 @@ def keyframe_gaps(stems: Seq[str]) -> np.ndarray:
     """Video frames between consecutive keyframes, (F - 1,), from the frame stems.
 
     Depth sequences are usually keyframes of a video, named by frame number (the
-    real SR305 sequence: ``030``, ``050``, ...).  When every stem is an integer and
-    they increase, the gaps are their differences; otherwise every gap is 1.  The
-    motion term of the energy divides by these gaps (see :mod:`ahs.fit.energy`).
+    real SR305 sequence: ``030``, ``050``, ...; ``frame_0030`` too,
+    :func:`ahs.io.sequence.frame_numbers`).  Where the stems give increasing numbers
+    the gaps are their differences; otherwise every gap is 1.  The motion term of the
+    energy divides by these gaps (see :mod:`ahs.fit.energy`).
     """
     stems = list(stems)
     if len(stems) < 2:
         return np.ones(0)
-    try:
-        n = np.array([int(s) for s in stems], dtype=np.float64)
-    except ValueError:
-        return np.ones(len(stems) - 1)
-    d = np.diff(n)
-    return d if np.all(d > 0) else np.ones(len(stems) - 1)
+    n = frame_numbers(stems)
+    return np.ones(len(stems) - 1) if n is None else np.diff(n)
 
 
 def motion_gaps(data: FitData, max_step_m: float = MAX_STEP_M) -> np.ndarray:

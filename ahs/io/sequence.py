@@ -82,6 +82,27 @@ def natural_sorted(names: Seq[str]) -> list[str]:
     return sorted(names, key=natural_key)
 
 
+_NUMBERED = re.compile(r"^(.*?)(\d+)$")
+
+
+def frame_numbers(stems: Seq[str]) -> np.ndarray | None:
+    """The video frame number of each stem, (F,) float, or None when the stems carry none.
+
+    A stem is a frame number (CONTRACT.md's ``000``, ``008``, ...) or ends in one after a
+    prefix that every stem shares (``frame_0030``, ``depth-0050``); the numbers must
+    increase in the stems' order.  Anything else (``a``, ``b``; numbers that repeat or
+    fall) says nothing about the timing: None.
+    """
+    stems = list(stems)
+    if not stems:
+        return None
+    parts = [_NUMBERED.match(str(s)) for s in stems]
+    if any(m is None for m in parts) or len({m.group(1) for m in parts}) != 1:
+        return None
+    n = np.array([int(m.group(2)) for m in parts], dtype=np.float64)
+    return n if np.all(np.diff(n) > 0) else None
+
+
 @dataclass(frozen=True)
 class Sequence:
     """A depth sequence read from disk.

@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ahs.io.gltf import Rig, top_weights
+from ahs.io.sequence import frame_numbers
 from ahs.model import kinematics as kin
 
 __all__ = ["hand_rig", "keyframe_times"]
@@ -20,13 +21,10 @@ __all__ = ["hand_rig", "keyframe_times"]
 
 def keyframe_times(stems: Seq[str], fps: float = 30.0) -> np.ndarray:
     """Animation times (s) of the fitted frames: the stems are video frame numbers
-    (CONTRACT.md's ``000.png, 008.png, ...``) at ``fps``; stems that are not increasing
-    numbers are spaced one frame apart."""
-    try:
-        n = np.array([int(s) for s in stems], dtype=np.float64)
-    except ValueError:
-        n = np.arange(len(stems), dtype=np.float64)
-    if len(n) > 1 and not np.all(np.diff(n) > 0):
+    (CONTRACT.md's ``000.png, 008.png, ...``, :func:`ahs.io.sequence.frame_numbers`) at
+    ``fps``; stems that are not increasing numbers are spaced one frame apart."""
+    n = frame_numbers(stems)
+    if n is None:
         n = np.arange(len(stems), dtype=np.float64)
     return (n - (n[0] if len(n) else 0.0)) / fps
 

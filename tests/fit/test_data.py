@@ -166,6 +166,11 @@ def test_keyframe_gaps_from_numeric_stems():
     assert np.array_equal(keyframe_gaps(["a", "b", "c"]), [1, 1])
     assert np.array_equal(keyframe_gaps(["5", "3"]), [1])  # not increasing: no timing known
     assert keyframe_gaps(["000"]).shape == (0,)
+    # A shared prefix before the number is a frame number too; mixed prefixes are not.
+    assert np.array_equal(keyframe_gaps(["frame_0030", "frame_0050", "frame_0110"]), [20, 60])
+    assert np.array_equal(keyframe_gaps(["depth-7", "depth-9"]), [2])
+    assert np.array_equal(keyframe_gaps(["cam1_030", "cam2_050"]), [1])
+    assert np.array_equal(keyframe_gaps(["a1", "a1b"]), [1])
 
 
 def _moved(data, offsets):
