@@ -284,7 +284,9 @@ def poor_fit_warnings(data: Any, metrics: dict[str, Any]) -> list[str]:
                    f"intrinsics.json, the handedness, and the masks in the fit")
     for stem, e in per.items():
         others = [v for s, v in per.items() if s != stem]
-        ref = float(np.median(others)) if others else 0.0
+        if not others:  # one frame: the sequence's line says it all
+            break
+        ref = float(np.median(others))
         if e > POOR_FIT_MM and e > POOR_FIT_RATIO * ref:
             out.append(f"{Path(data.source) / (stem + '.png')}: the fitted hand is {e:.1f} mm from this frame's "
                        f"hand points (the other frames {ref:.2f} mm): its pose may be wrong, or its segment not the "
