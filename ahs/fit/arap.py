@@ -41,7 +41,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Spokes", "spokes_from_faces", "fit_rotations", "arap_residuals", "arap_jacobians"]
+__all__ = ["Spokes", "spokes_from_faces", "fit_rotations", "arap_residuals", "arap_jacobians", "spoke_gram_blocks",
+           "arap_gram_blocks"]
 
 
 @dataclass(frozen=True)
@@ -160,3 +161,68 @@ def arap_jacobians(spokes: Spokes, R: np.ndarray) -> tuple[sp.coo_matrix, sp.coo
         shape=(3 * E, 3 * M),
     )
     return JX, JY
+
+
+def spoke_reverse(spokes: Spokes) -> np.ndarray:
+    """(E,) index of each spoke's reverse (j, i)."""
+    key = spokes.i * spokes.n_vertices + spokes.j
+    rkey = spokes.j * spokes.n_vertices + spokes.i
+    order = np.argsort(key, kind="stable")
+    return order[np.searchsorted(key[order], rkey)]
+
+
+def spoke_gram_blocks(spokes: Spokes, A: np.ndarray, reverse: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The 3 x 3 blocks of ``K(A) = sum_s (e_i - e_j)(e_i - e_j)^T kron A_s`` (3M, 3M).
+
+    ``K`` is what the Gram matrices of :func:`arap_jacobians` are made of (see
+    :func:`arap_gram_blocks`).  Its block ``(i, i)`` is the sum over the spokes at
+    ``i`` (either end) of ``A_s``, and block ``(i, j)`` of an edge is ``-(A_(i,j) +
+    A_(j,i))``: every spoke's reverse must be a spoke too (as :func:`spokes_from_faces`
+    gives them).
+
+    Args:
+        A: (..., E, 3, 3) one matrix per spoke (leading dimensions: several meshes of
+            the same spokes at once), or (3, 3) for every spoke.
+        reverse: :func:`spoke_reverse` of the spokes, if the caller keeps it.
+    Returns:
+        diag (..., M, 3, 3): block (i, i); off (..., E, 3, 3): block
+        ``(spokes.i[s], spokes.j[s])``.
+    """
+    E, M = spokes.n, spokes.n_vertices
+    A = np.asarray(A, dtype=np.float64)
+    if A.shape == (3, 3):
+        A = np.broadcast_to(A, (E, 3, 3))
+    rev = spoke_reverse(spokes) if reverse is None else reverse
+    B = A + A[..., rev, :, :]
+    i = spokes.i
+    counts = np.bincount(i, minlength=M)
+    if E and np.all(counts > 0) and np.all(i[1:] >= i[:-1]):  # grouped by vertex: a segmented sum
+        diag = np.add.reduceat(B, np.concatenate([[0], np.cumsum(counts)[:-1]]), axis=-3)
+    else:
+        flat = B.reshape(-1, E, 3, 3)
+        diag = np.zeros((len(flat), M, 3, 3))
+        for d, b in zip(diag, flat):
+            np.add.at(d, i, b)
+        diag = diag.reshape(B.shape[:-3] + (M, 3, 3))
+    return diag, -B
+
+
+def arap_gram_blocks(spokes: Spokes, R: np.ndarray, reverse: np.ndarray | None = None
+                     ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The Gram matrix of the ARAP Jacobians of :func:`arap_jacobians` by blocks.
+
+    With ``J_X`` (``+I`` at i, ``-I`` at j) and ``J_Y`` (``-R_i`` at i, ``+R_i`` at j)
+    per spoke: ``J_X^T J_X = K(I)`` (a constant Laplacian), ``J_X^T J_Y = -K(R_i)`` and
+    ``J_Y^T J_Y = K(R_i^T R_i)`` (:func:`spoke_gram_blocks`; ``= K(I)`` for rotations).
+
+    Args:
+        R: (..., M, 3, 3) the rotations (leading dimensions: several meshes at once).
+    Returns:
+        {"xx", "xy", "yy"}: (diag, off) blocks as :func:`spoke_gram_blocks` gives them.
+    """
+    rev = spoke_reverse(spokes) if reverse is None else reverse
+    Ri = np.asarray(R)[..., spokes.i, :, :]
+    xy = spoke_gram_blocks(spokes, Ri, rev)
+    return {"xx": spoke_gram_blocks(spokes, np.eye(3), rev), "xy": (-xy[0], -xy[1]),
+            "yy": spoke_gram_blocks(spokes, np.einsum("...eji,...ejk->...eik", Ri, Ri), rev)}

@@ -737,6 +737,7 @@ class Problem:
         self.max_uv_step = float(max_uv_step)
         self._column_map: sp.csr_matrix | None = None  # built on first use (column_map)
         self._shape_cache: tuple | None = None  # (core, kappa, inst, residuals, rotations), see _shape_terms
+        self._gram_pattern: tuple | None = None  # see _instance_gram
 
     @classmethod
     def priors_only(cls, model: Any, n_frames: int, config: EnergyConfig, active=BLOCKS,
@@ -776,7 +777,11 @@ class Problem:
         Returns:
             dict with "r" (R,), "terms" (name -> energy), "term_rows" (name -> slice),
             "rotations", and if jacobian "J" (csr (R, n)) and "point_rows" (N, k) int64:
-            the rows of J in which each point's correspondence appears.
+            the rows of J in which each point's correspondence appears; with instance
+            meshes among the unknowns also "known_gram": (rows, G), the instance term's
+            rows and their Gram matrix G = J[rows]^T J[rows] (csr (n, n)), formed from
+            the ARAP blocks (:func:`ahs.fit.arap.arap_gram_blocks`) for LM's normal
+            equations (:func:`ahs.fit.lm.solve_damped`).
         """
         cfg, em = self.cfg, self.em
         N = self.N
@@ -820,7 +825,8 @@ class Problem:
         if m2d_rows:
             coos["m2d"].add(np.concatenate(m2d_rows), np.concatenate(m2d_cols), np.concatenate(m2d_vals))
 
-        self._shape_terms(state, jacobian, rotations, rs, coos, rot_out)
+        grams: dict[str, sp.csr_matrix] = {}
+        self._shape_terms(state, jacobian, rotations, rs, coos, rot_out, grams)
 
         # The priors (ahs.fit.priors): pure terms over theta (frame-major) and kappa.
         th_cols = self._col("theta", np.arange(self.F * self.P))
@@ -883,6 +889,9 @@ class Problem:
             if cfg.lambda_norm > 0:
                 pr.append(3 * np.arange(N)[:, None] + e3 + term_rows["normals"].start)
             out["point_rows"] = np.concatenate(pr, axis=1)
+            if "instance" in grams:
+                sl = term_rows["instance"]
+                out["known_gram"] = (np.arange(sl.start, sl.stop), grams["instance"])
         return out
 
     def _frame_terms(self, f: int, state: State, basis: SurfaceBasis, jacobian: bool) -> dict[str, Any]:
@@ -1105,7 +1114,8 @@ class Problem:
         return state.replace(**kw)
 
     def _shape_terms(self, state: State, jacobian: bool, rotations: dict[str, Any] | None,
-                     rs: dict[str, np.ndarray], coos: dict[str, "_Coo"], rot_out: dict[str, Any]) -> None:
+                     rs: dict[str, np.ndarray], coos: dict[str, "_Coo"], rot_out: dict[str, Any],
+                     grams: dict[str, sp.csr_matrix] | None = None) -> None:
         """The terms that depend on the shape alone (core, instance, skeleton, L2):
         their residuals into ``rs``, Jacobian entries into ``coos``, ARAP rotations into
         ``rot_out``.  A problem in which no shape block moves (a pose stage) computes
@@ -1154,6 +1164,10 @@ class Problem:
                     self._add_sparse(coos["instance"], si * JX_, "inst", f, row_offset=off)
                     self._add_sparse(coos["instance"], si * JY_, "core", row_offset=off)
             rot_out["inst"] = Ri_all
+            if jacobian and grams is not None:
+                G = self._instance_gram(Ri_all, si * si)
+                if G is not None:
+                    grams["instance"] = G
         rs["instance"] = np.concatenate(r_inst) if r_inst else np.zeros(0)
 
         # Skeleton and L2 (ahs.fit.priors).
@@ -1178,6 +1192,64 @@ class Problem:
             self._shape_cache = (state.core.copy(), state.kappa.copy(),
                                  None if state.inst is None else state.inst.copy(),
                                  {k: rs[k] for k in ("core", "instance", "skeleton", "l2")}, dict(rot_out))
+
+    def _instance_gram(self, R: np.ndarray, w: float) -> sp.csr_matrix | None:
+        """The Gram matrix (csr (n, n)) of the instance term's Jacobian rows, from the
+        ARAP blocks of every frame (:func:`ahs.fit.arap.arap_gram_blocks`) with weight
+        ``w`` (= sqrt(lambda_inst)^2 L^2); None when neither the instances nor the core
+        are unknowns.  The pattern depends on the layout only and is built once; an
+        evaluation fills in its values."""
+        inst = [self._col("inst", np.arange(3 * self.M), f) for f in range(self.F)]
+        core = self._col("core", np.arange(3 * self.M))
+        has_inst = inst[0] is not None
+        if not has_inst and core is None:
+            return None
+        sp_ = self.em.spokes
+        M = self.M
+        if self._gram_pattern is None:
+            bi = np.concatenate([np.arange(M), sp_.i])
+            bj = np.concatenate([np.arange(M), sp_.j])
+            a = np.arange(3)
+            rl = np.broadcast_to(3 * bi[:, None, None] + a[None, :, None], (len(bi), 3, 3)).ravel()
+            cl = np.broadcast_to(3 * bj[:, None, None] + a[None, None, :], (len(bi), 3, 3)).ravel()
+            rows, cols = [], []
+            if has_inst:
+                for f in range(self.F):
+                    rows.append(inst[f][rl])
+                    cols.append(inst[f][cl])
+            if core is not None:
+                rows.append(core[rl])
+                cols.append(core[cl])
+            if has_inst and core is not None:
+                for f in range(self.F):  # (inst_f, core) and its transpose (core, inst_f)
+                    rows += [inst[f][rl], core[cl]]
+                    cols += [core[cl], inst[f][rl]]
+            rows, cols = np.concatenate(rows), np.concatenate(cols)
+            n = self.layout.n
+            order = sp.csr_matrix((np.arange(len(rows), dtype=np.float64), (rows, cols)), shape=(n, n))
+            if order.nnz != len(rows):
+                raise AssertionError("the instance Gram pattern has repeated entries")
+            rev = arap.spoke_reverse(sp_)
+            xx = np.concatenate(arap.spoke_gram_blocks(sp_, np.eye(3), rev)).ravel()
+            self._gram_pattern = (order.indices.copy(), order.indptr.copy(), order.data.astype(np.int64), rev, xx)
+        indices, indptr, perm, rev, xx = self._gram_pattern
+        # Every frame at once: (F, M, 3, 3) and (F, E, 3, 3) blocks of J_X^T J_Y, and
+        # J_Y^T J_Y summed over the frames (the core is shared) with R^T R as it is.
+        Ri = R[:, sp_.i]
+        vals = []
+        if has_inst:
+            vals += [xx] * self.F
+        if core is not None:
+            yy_d, yy_o = arap.spoke_gram_blocks(sp_, np.einsum("feji,fejk->eik", Ri, Ri), rev)
+            vals.append(np.concatenate([yy_d, yy_o]).ravel())
+        if has_inst and core is not None:
+            xy_d, xy_o = arap.spoke_gram_blocks(sp_, Ri, rev)
+            xy = -np.concatenate([xy_d, xy_o], axis=1).reshape(self.F, -1)
+            for f in range(self.F):
+                vals += [xy[f], xy[f]]
+        data = w * np.concatenate(vals)[perm]
+        n = self.layout.n
+        return sp.csr_matrix((data, indices, indptr), shape=(n, n))
 
     def frame_energies(self, state: State) -> np.ndarray:
         """(F,) each frame's own share of the energy: its points' data and normal

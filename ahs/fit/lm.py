@@ -420,6 +420,18 @@ def _bsr_gram(B: sp.bsr_matrix, n: int) -> sp.csr_matrix:
     return S
 
 
+def _crop(G: sp.spmatrix, n: int) -> sp.csr_matrix:
+    """The leading (n, n) block of a csr G that has no entries in its later columns
+    (its rows are cut by their pointers; see :func:`_bsr_gram`)."""
+    G = sp.csr_matrix(G)
+    if G.shape == (n, n):
+        return G
+    end = G.indptr[n]
+    if end and G.indices[:end].max() >= n:
+        raise ValueError("known_gram has entries in the point columns")
+    return sp.csr_matrix((G.data[:end], G.indices[:end], G.indptr[:n + 1]), shape=(n, n))
+
+
 def _split_columns(J: sp.csr_matrix, n1: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """``J[:, :n1], J[:, n1:]`` of a csr matrix in one pass over its entries (slicing
     columns of a csr matrix through csc costs two conversions of all of J)."""
@@ -454,6 +466,7 @@ def solve_damped(
     precond_blocks: "list[np.ndarray] | BlockPreconditioner | None" = None,
     column_map: sp.csr_matrix | None = None,
     cache: dict | None = None,
+    known_gram: tuple[np.ndarray, sp.spmatrix] | None = None,
 ) -> np.ndarray:
     """Solve ``(J^T J + mu diag(D)) delta = -g``, eliminating point blocks if any.
 
@@ -472,13 +485,23 @@ def solve_damped(
             blocks ``J^T J`` is kept in it and formed once per J.  Measured on the
             bench's render refinement: ``J^T J`` 0.68 s of a 1.34 s solve, and 6 of its
             12 iterations rejected.
+        known_gram: ``(rows, G)``: rows of J (no point rows among them) whose Gram
+            matrix ``G = J[rows]^T J[rows]`` (csr (n, n), nothing in the point columns)
+            the problem formed from their structure; they are left out of the sparse
+            product (the instance term's ARAP rows: :meth:`ahs.fit.energy.Problem.evaluate`;
+            measured on the bench's 15-frame shape stage: 302k of the 347k non-point rows).
     """
     n = J.shape[1]
     npb = n_point_blocks * block
     if npb == 0:
         S = None if cache is None else cache.get("gram")
         if S is None:
-            S = gram(J)
+            if known_gram is None:
+                S = gram(J)
+            else:
+                keep = np.ones(J.shape[0], dtype=bool)
+                keep[known_gram[0]] = False
+                S = (gram(J.tocsr()[np.flatnonzero(keep)]) + _crop(known_gram[1], n)).tocsr()
             if cache is not None:
                 cache["gram"] = S
         return _solve_sym(S, -g, cfg, precond_blocks, column_map, mu * D)
@@ -509,8 +532,15 @@ def solve_damped(
     J1t = sp.bsr_matrix((np.matmul(Q[brow], Bp.data), Bp.indices, Bp.indptr), shape=Bp.shape)
     other = np.ones(J.shape[0], dtype=bool)
     other[rows_flat] = False
+    if known_gram is not None:
+        if not np.all(other[known_gram[0]]):
+            raise ValueError("known_gram rows include point rows")
+        other[known_gram[0]] = False
     J1o = J1[np.flatnonzero(other)]
-    S = (_bsr_gram(J1t, n1) + gram(J1o)).tocsr()
+    S = _bsr_gram(J1t, n1) + gram(J1o)
+    if known_gram is not None:
+        S = S + _crop(known_gram[1], n1)
+    S = S.tocsr()
     y = np.einsum("pki,pij,pj->pk", T, Ki, g2)
     By = J1p.T @ y.ravel()
     if T1 is not None:
@@ -594,7 +624,8 @@ def levenberg_marquardt(
             :class:`scipy.sparse.linalg.LinearOperator` together with "jtj_diag", an
             estimate of diag(J^T J): the step is then solved matrix-free by CG,
             :func:`solve_damped_operator`) and, when
-            n_point_blocks > 0, "point_rows" (N, k) int.
+            n_point_blocks > 0, "point_rows" (N, k) int; optionally "known_gram"
+            (:func:`solve_damped`).
         retract: ``(state, delta (n,)) -> state``.
         state: the start.
         config: :class:`LMConfig`.
@@ -663,7 +694,7 @@ def levenberg_marquardt(
                     delta = solve_damped_operator(J, g, mu, D, config, ev.get("preconditioner"))
                 else:
                     delta = solve_damped(J, g, mu, D, config, n_point_blocks, ev.get("point_rows"), block,
-                                         precond_blocks, Tm, cache)
+                                         precond_blocks, Tm, cache, ev.get("known_gram"))
         except (RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             if isinstance(exc, ValueError) and "point" in str(exc):
                 raise

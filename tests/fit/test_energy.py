@@ -93,6 +93,30 @@ def test_arap_rotations_and_jacobians(hand, rng):
         assert np.sum(arap.arap_residuals(spk, X2, V, Rp)[0] ** 2) >= E0
 
 
+def _blocks_to_csr(spk, diag, off):
+    M = spk.n_vertices
+    bi = np.concatenate([np.arange(M), spk.i])
+    bj = np.concatenate([np.arange(M), spk.j])
+    a = np.arange(3)
+    rows = (3 * bi[:, None, None] + a[None, :, None]) + 0 * a[None, None, :]
+    cols = (3 * bj[:, None, None] + a[None, None, :]) + 0 * a[None, :, None]
+    vals = np.concatenate([diag, off])
+    return sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * M, 3 * M))
+
+
+def test_arap_gram_blocks_are_the_jacobians_gram(hand, rng):
+    V = hand.template.vertices
+    spk = arap.spokes_from_faces(hand.template.faces, len(V))
+    # Rotations and, for K itself, any matrices: the blocks hold for both.
+    for R in (kin.exp_map(0.3 * rng.normal(size=(len(V), 3))), rng.normal(size=(len(V), 3, 3))):
+        JX, JY = (J.tocsr() for J in arap.arap_jacobians(spk, R))
+        g = arap.arap_gram_blocks(spk, R)
+        for key, (A, B) in {"xx": (JX, JX), "xy": (JX, JY), "yy": (JY, JY)}.items():
+            want = (A.T @ B).toarray()
+            got = _blocks_to_csr(spk, *g[key]).toarray()
+            assert np.abs(got - want).max() <= 1e-12 * max(np.abs(want).max(), 1.0), key
+
+
 def test_joint_regressor_exact(hand):
     reg = build_regressor(hand.template.vertices, hand.skeleton)
     J, _ = rest_joints(hand.skeleton, kin.identity_shape(hand.n_bones), reg.leaves)
@@ -177,6 +201,26 @@ def test_jacobian_per_block(hand, rng, use_instances):
                 assert np.abs(an[sl]).max() > 1e-8, (block, term)
             else:
                 assert np.abs(an[sl]).max() == 0.0, (block, term)
+
+
+@pytest.mark.parametrize("active", [en.BLOCKS, ("theta", "corr", "inst", "kappa"), ("theta", "core", "kappa")])
+def test_known_gram_is_the_instance_rows_gram(hand, rng, active):
+    prob0, st = small_problem(hand, rng, True)
+    prob = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, prob0.F, prob0.cfg, active, True,
+                      frame_gaps=prob0.frame_gaps)
+    for _ in range(2):  # the second evaluation reuses the pattern
+        ev = prob.evaluate(st, True)
+        rows, G = ev["known_gram"]
+        sl = ev["term_rows"]["instance"]
+        assert np.array_equal(rows, np.arange(sl.start, sl.stop))
+        Jr = ev["J"][rows]
+        want = (Jr.T @ Jr).toarray()
+        assert np.abs(G.toarray() - want).max() <= 1e-12 * np.abs(want).max()
+        st = prob.retract(st, 1e-3 * rng.standard_normal(prob.layout.n))
+    # No instances among the unknowns, nor the core: nothing to give.
+    pose = en.Problem(hand, prob0.points, prob0.normals, prob0.point_frame, prob0.F, prob0.cfg, ("theta", "corr"),
+                      True, frame_gaps=prob0.frame_gaps)
+    assert "known_gram" not in pose.evaluate(st, True)
 
 
 @pytest.mark.parametrize("kernel", ["cauchy", "geman_mcclure"])
