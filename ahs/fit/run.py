@@ -243,6 +243,10 @@ def run_fit(
 #: reference subject 209 (3.1-3.6 mm against 0.7 mm), each a pose the fit got wrong.
 POOR_FIT_MM = 3.0
 POOR_FIT_RATIO = 2.5
+#: A sequence is also reported when its median frame's E_m2d is above this (px): of the
+#: studies' 246 fits the largest is 4.8 px; intrinsics with fx and fy ten times too
+#: large gave 13.2 px (and E_d2m only 2.5 mm).
+POOR_SILHOUETTE_PX = 8.0
 
 
 def motion_warnings(data: Any) -> list[str]:
@@ -267,8 +271,9 @@ def motion_warnings(data: Any) -> list[str]:
 def poor_fit_warnings(data: Any, metrics: dict[str, Any]) -> list[str]:
     """One line per frame that the fitted model does not explain: its E_d2m above
     :data:`POOR_FIT_MM` and :data:`POOR_FIT_RATIO` times the other frames' median
-    (a pose the fit got wrong, a segment that is not the hand); and first one line for
-    the sequence when the median frame is above :data:`POOR_FIT_MM` (measured: depth
+    (a pose the fit got wrong, a segment that is not the hand); before them, for the
+    sequence, one line when its median frame's E_d2m is above :data:`POOR_FIT_MM` and
+    one when its median frame's E_m2d is above :data:`POOR_SILHOUETTE_PX` (measured: depth
     in the wrong unit, 8 or 0.1 times the true one, gave 4.1 and 4.3 mm with a hand of
     normal size fitted to part of the data; of the studies' 246 fits, two render-only
     fits from the automatic start, 3.1 and 3.3 mm)."""
@@ -282,6 +287,12 @@ def poor_fit_warnings(data: Any, metrics: dict[str, Any]) -> list[str]:
         out.append(f"{data.source}: the fitted hand is {typical:.1f} mm from the hand points (median over the "
                    f"frames; fits that explain their data: 0.5-2 mm): check depth_unit_mm and the camera in "
                    f"intrinsics.json, the handedness, and the masks in the fit")
+    m2d = [float(m["E_m2d_px"]) for m in metrics.get("per_frame", {}).values()
+           if m.get("E_m2d_px") is not None and np.isfinite(m["E_m2d_px"])]
+    if m2d and float(np.median(m2d)) > POOR_SILHOUETTE_PX:
+        out.append(f"{data.source}: the fitted hand's silhouette is {float(np.median(m2d)):.1f} px outside the "
+                   f"observed hand (median over the frames; fits that explain their data: 1-5 px): check fx, fy, "
+                   f"cx and cy in intrinsics.json, the handedness, and the masks in the fit")
     for stem, e in per.items():
         others = [v for s, v in per.items() if s != stem]
         if not others:  # one frame: the sequence's line says it all

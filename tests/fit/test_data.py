@@ -214,6 +214,9 @@ def test_poorly_fitted_frames_are_named(data):
     lines = poor_fit_warnings(data, metrics(4.0, 5.0, 4.5))  # every frame: the sequence is named once
     assert len(lines) == 1 and lines[0].startswith(data.source) and "4.5 mm" in lines[0] and "depth_unit_mm" in lines[0]
     assert poor_fit_warnings(data, metrics(0.5, float("nan"), None)) == []
+    wide = {"per_frame": {s: {"E_d2m_mm": 0.5, "E_m2d_px": v} for s, v in zip(data.stems, (12.0, 14.0, 3.0))}}
+    lines = poor_fit_warnings(data, wide)
+    assert len(lines) == 1 and "12.0 px" in lines[0] and "fx, fy" in lines[0]
     one = dataclasses.replace(data, frames=data.frames[:1])
     lines = poor_fit_warnings(one, {"per_frame": {"000": {"E_d2m_mm": 5.5}}})
     assert len(lines) == 1 and "5.5 mm" in lines[0] and "000.png" not in lines[0]  # the sequence's line only
