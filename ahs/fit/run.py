@@ -36,6 +36,13 @@ class DataConfig:
             500, the size every shipped study fits at (the held-out accuracy of the
             README is measured there); 800 cost the 15-frame bench fit's shape stage
             7.1 s per LM iteration against 5.6 s, for no accuracy the studies saw.
+            1500 on the reference simulator's training subjects 100-105 (15 frames,
+            correspondence fits): bone MAE 1.70 -> 1.61 mm, rest model 0.79 -> 0.75
+            mm, posed surfaces 1.52 -> 1.44 mm, for 2.2 times the fit time; the fitted
+            bones follow their own departures from the template's proportions a little
+            more (signed error against departure, mm per mm: slope -0.46 -> -0.37).
+            So the phalanges' shrinkage is in part the data's, and points buy it back
+            slowly.
         seed: seed of the subsample.
         frames: which of the sequence's frames are fitted: ``"all"``, or ``"even"`` /
             ``"odd"``: the 1st, 3rd, 5th, ... / the 2nd, 4th, ... frame of the folder in
