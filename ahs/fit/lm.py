@@ -489,7 +489,7 @@ def solve_damped(
             matrix ``G = J[rows]^T J[rows]`` (csr (n, n), nothing in the point columns)
             the problem formed from their structure; they are left out of the sparse
             product (the instance term's ARAP rows: :meth:`ahs.fit.energy.Problem.evaluate`;
-            measured on the bench's 15-frame shape stage: 302k of the 347k non-point rows).
+            measured on the bench's 15-frame shape stage: 212k of its 302k non-point rows).
     """
     n = J.shape[1]
     npb = n_point_blocks * block

@@ -81,6 +81,31 @@ def test_the_step_in_offset_coordinates_solves_the_same_normal_equations(hand, r
     np.testing.assert_allclose(J @ a, J @ b, rtol=1e-4, atol=1e-4 * np.abs(J @ b).max())
 
 
+def test_a_known_gram_gives_the_same_step(hand, rng):
+    """The problem's Gram of its instance rows (``known_gram``) in place of their sparse
+    product: the same step with the point blocks eliminated and, with no point blocks,
+    on a plain system whose known rows are any rows."""
+    prob, st, ev = _problem_system(hand, rng)
+    J, r, T = ev["J"], ev["r"], ev["column_map"]
+    Jw = (J @ T).tocsr()
+    g = Jw.T @ r
+    D = np.asarray(Jw.multiply(Jw).sum(axis=0)).ravel() + 1e-9
+    npb, rows, spec = prob.layout.n_point_blocks, ev["point_rows"], prob.precond_blocks()
+    assert "known_gram" in ev
+    direct = lm.LMConfig(linear_solver="splu")
+    ref = lm.solve_damped(J, g, 1e-3, D, direct, npb, rows, 2, spec, T)
+    got = lm.solve_damped(J, g, 1e-3, D, direct, npb, rows, 2, spec, T, known_gram=ev["known_gram"])
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    with pytest.raises(ValueError, match="point rows"):
+        lm.solve_damped(J, g, 1e-3, D, direct, npb, rows, 2, spec, T, known_gram=(rows[:, 0], ev["known_gram"][1]))
+    A = sp.random(300, 80, density=0.1, random_state=np.random.default_rng(5), format="csr")
+    sub = np.arange(40, 200)
+    G = (A[sub].T @ A[sub]).tocsr()
+    g2, D2 = A.T @ rng.standard_normal(300), np.ones(80)
+    np.testing.assert_allclose(lm.solve_damped(A, g2, 1e-2, D2, direct, known_gram=(sub, G)),
+                               lm.solve_damped(A, g2, 1e-2, D2, direct), rtol=1e-9, atol=1e-13)
+
+
 def test_the_block_preconditioner_is_the_inverse_of_its_blocks(rng):
     n = 20
     A = rng.standard_normal((40, n))
