@@ -72,7 +72,7 @@ from ahs.fit.types import FitData, FitParams, FrameData
 from ahs.model import kinematics as kin
 from ahs.model.nearest import SurfaceDistance
 
-__all__ = ["InitConfig", "initialise", "rigid_icp", "frame_axes", "rotation_angle", "finger_pose"]
+__all__ = ["InitConfig", "initialise", "other_hand_message", "rigid_icp", "frame_axes", "rotation_angle", "finger_pose"]
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,9 @@ class InitConfig:
             instead of zeros.
         finger_weight: ICP weight of finger points relative to palm points (by the
             template's skinning weights of wrist and metacarpals).
+        handedness_check_frames: after the initialisation, ``ahs fit`` initialises the
+            other hand on this many frames and warns when it fits them better
+            (:func:`other_hand_message`; about a second); 0: no check.
     """
 
     level: int = 2
@@ -131,12 +134,15 @@ class InitConfig:
     scale_frames: int = 8
     keep_finger_pose: bool = False
     finger_weight: float = 0.25
+    handedness_check_frames: int = 3
 
     def __post_init__(self) -> None:
         if self.level < 1 or self.render_level < 1:
             raise ValueError("level and render_level must be >= 1")
         if self.icp_iterations < 1:
             raise ValueError(f"icp_iterations must be >= 1, got {self.icp_iterations}")
+        if self.handedness_check_frames < 0:
+            raise ValueError(f"handedness_check_frames must be >= 0, got {self.handedness_check_frames}")
         if not (self.sigma_mm > 0 and min(self.icp_sigma_mm) > 0 and self.trim_mm > 0):
             raise ValueError("sigma_mm, icp_sigma_mm and trim_mm must be > 0")
         if self.render_stride < 1:
@@ -565,3 +571,39 @@ def initialise(model: Any, data: FitData, config: dict[str, Any] | InitConfig | 
         "config": to_dict(cfg),
     }
     return params, info
+
+
+def other_hand_message(data: FitData, config: "InitConfig | dict[str, Any] | None", info: dict[str, Any],
+                       surface: str = "loop", n_frames: int = 3) -> str | None:
+    """A warning when the other hand fits the frames better than ``data.handedness``.
+
+    The hand's side is the one thing about the subject that the fit takes as given
+    (from ``intrinsics.json``, or assumed).  The other hand is initialised on
+    ``n_frames`` evenly spaced frames and its best single-frame initialisation scores
+    compared, by their median, with those the fit's own initialisation (``info``, from
+    :func:`initialise`) found on the same frames.  Measured with whole initialisations
+    of both hands on the personalisation study's 24 held-out sequences (both hands, both
+    simulators): the true hand's median score was the lower on every one, by a factor
+    1.31-1.72; on the real SR305 sequence by 1.11.  A left hand fitted as a right one
+    gave E_d2m 2.5 mm against 0.5 mm.
+
+    Returns:
+        the message, or None when the fit's hand scores as well or better.
+    """
+    import dataclasses
+
+    from ahs.fit.data import data_subset
+    from ahs.model.hand import load_hand
+
+    idx = np.unique(np.linspace(0, data.n_frames - 1, min(n_frames, data.n_frames)).round().astype(int))
+    own = float(np.median([info["frames"][i]["best_single_score"] for i in idx]))
+    other = "right" if data.handedness == "left" else "left"
+    sub = dataclasses.replace(data_subset(data, [data.frames[i].stem for i in idx]), handedness=other)
+    _, theirs_info = initialise(load_hand(other, surface), sub, config, return_info=True)
+    theirs = float(np.median([f["best_single_score"] for f in theirs_info["frames"]]))
+    if not theirs < own:
+        return None
+    given = "given" if data.intrinsics.handedness is not None else "assumed"
+    return (f"{data.source}/intrinsics.json: the fit takes a {data.handedness} hand ({given}), but a {other} hand "
+            f"fits these frames better (initialisation score {theirs:.2f} against {own:.2f}, median of "
+            f"{len(idx)} frames): if it is a {other} hand, set \"handedness\": \"{other}\"")

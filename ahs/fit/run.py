@@ -21,7 +21,7 @@ from ahs import progress
 from ahs.config import load_config, to_dict
 from ahs.errors import InputError
 from ahs.fit.correspondence import CorrespondenceConfig, CorrespondenceFitter
-from ahs.fit.init import InitConfig
+from ahs.fit.init import InitConfig, other_hand_message
 from ahs.io.outputs import check_output
 from ahs.fit.render import RenderConfig, RenderFitter
 from ahs.fit.types import METHODS  # defined there (light) for the command line; ahs.fit.run.METHODS stays
@@ -186,6 +186,10 @@ def run_fit(
         _stage(f"starting from {start}", quiet)
     else:
         init, info = initialise(model, data, cfg.init, return_info=True)
+        if cfg.init.handedness_check_frames > 0:
+            message = other_hand_message(data, cfg.init, info, cfg.model.surface, cfg.init.handedness_check_frames)
+            if message is not None:
+                warnings.warn(message, stacklevel=2)
     t2 = time.perf_counter()
     _stage(f"initialised (scale {init.kappa[0]:.3f}) in {t2 - t1:.1f} s", quiet)
     stages: dict[str, Any] = {}

@@ -49,6 +49,18 @@ def simulated(tmp_path_factory):
     return runs
 
 
+def test_the_other_hand_is_named_only_when_it_fits_better(simulated):
+    from ahs.fit.init import other_hand_message
+
+    for hand, data, model, params, info, gt in simulated:
+        assert other_hand_message(data, None, info) is None  # the true hand
+        other = "right" if hand == "left" else "left"
+        wrong = dataclasses.replace(data, handedness=other)
+        _, winfo = initialise(load_hand(other), wrong, return_info=True)
+        message = other_hand_message(wrong, None, winfo)
+        assert message is not None and f'"handedness": "{hand}"' in message and "intrinsics.json" in message
+
+
 def test_parameters_have_the_documented_form(simulated):
     for hand, data, model, params, info, gt in simulated:
         assert data.handedness == hand
