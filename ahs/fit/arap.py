@@ -89,19 +89,24 @@ def fit_rotations(spokes: Spokes, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     return _rotations(spokes, ex, ey)
 
 
-def _rotations(spokes: Spokes, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
-    outer = ey[:, :, None] * ex[:, None, :]  # (E, 3, 3): ey ex^T per spoke
-    M = spokes.n_vertices
+def _vertex_sums(spokes: Spokes, A: np.ndarray) -> np.ndarray:
+    """(..., M, 3, 3) the sum over the spokes at each vertex i of A (..., E, 3, 3)."""
+    E, M = spokes.n, spokes.n_vertices
     i = spokes.i
     counts = np.bincount(i, minlength=M)
-    if len(i) and np.all(counts > 0) and np.all(i[1:] >= i[:-1]):
+    if E and np.all(counts > 0) and np.all(i[1:] >= i[:-1]):
         # Spokes grouped by vertex (spokes_from_faces sorts them): one segmented sum,
         # several times faster than the unbuffered np.add.at.
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        S = np.add.reduceat(outer, starts, axis=0)
-    else:
-        S = np.zeros((M, 3, 3))
-        np.add.at(S, i, outer)
+        return np.add.reduceat(A, np.concatenate([[0], np.cumsum(counts)[:-1]]), axis=-3)
+    flat = A.reshape(-1, E, 3, 3)
+    out = np.zeros((len(flat), M, 3, 3))
+    for o, a in zip(out, flat):
+        np.add.at(o, i, a)
+    return out.reshape(A.shape[:-3] + (M, 3, 3))
+
+
+def _rotations(spokes: Spokes, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+    S = _vertex_sums(spokes, ey[:, :, None] * ex[:, None, :])  # sum of ey ex^T per vertex
     U, _, Vt = np.linalg.svd(S)
     R = np.einsum("mji,mkj->mik", Vt, U)  # V U^T
     neg = np.linalg.det(R) < 0
@@ -189,23 +194,12 @@ def spoke_gram_blocks(spokes: Spokes, A: np.ndarray, reverse: np.ndarray | None 
         diag (..., M, 3, 3): block (i, i); off (..., E, 3, 3): block
         ``(spokes.i[s], spokes.j[s])``.
     """
-    E, M = spokes.n, spokes.n_vertices
     A = np.asarray(A, dtype=np.float64)
     if A.shape == (3, 3):
-        A = np.broadcast_to(A, (E, 3, 3))
+        A = np.broadcast_to(A, (spokes.n, 3, 3))
     rev = spoke_reverse(spokes) if reverse is None else reverse
     B = A + A[..., rev, :, :]
-    i = spokes.i
-    counts = np.bincount(i, minlength=M)
-    if E and np.all(counts > 0) and np.all(i[1:] >= i[:-1]):  # grouped by vertex: a segmented sum
-        diag = np.add.reduceat(B, np.concatenate([[0], np.cumsum(counts)[:-1]]), axis=-3)
-    else:
-        flat = B.reshape(-1, E, 3, 3)
-        diag = np.zeros((len(flat), M, 3, 3))
-        for d, b in zip(diag, flat):
-            np.add.at(d, i, b)
-        diag = diag.reshape(B.shape[:-3] + (M, 3, 3))
-    return diag, -B
+    return _vertex_sums(spokes, B), -B
 
 
 def arap_gram_blocks(spokes: Spokes, R: np.ndarray, reverse: np.ndarray | None = None

@@ -43,7 +43,7 @@ from ahs.fit.types import FitData, FrameData
 from ahs.io.sequence import Sequence, frame_numbers, natural_sorted, read_sequence
 from ahs.imaging.camera import normals_from_depth, points_from_depth
 
-__all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "motion_gaps",
+__all__ = ["prepare_data", "select_frames", "voxel_subsample", "data_subset", "keyframe_gaps", "motion_gaps", "hand_steps",
            "flying_pixels", "DEFAULT_HANDEDNESS", "MIN_POINTS", "FRAME_SELECTIONS", "MAX_STEP_M"]
 
 #: Handedness assumed when intrinsics.json says nothing.
@@ -374,8 +374,12 @@ def motion_gaps(data: FitData, max_step_m: float = MAX_STEP_M) -> np.ndarray:
         (F - 1,) gaps in video frames, ``inf`` where the tie is cut.
     """
     gaps = keyframe_gaps(data.stems)
-    if len(gaps) == 0:
-        return gaps
+    return np.where(hand_steps(data) > max_step_m * gaps, np.inf, gaps)
+
+
+def hand_steps(data: FitData) -> np.ndarray:
+    """(F - 1,) metres between the median points of consecutive frames' hands."""
+    if data.n_frames < 2:
+        return np.zeros(0)
     centre = np.array([np.median(np.asarray(f.points, dtype=np.float64), axis=0) for f in data.frames])
-    step = np.linalg.norm(np.diff(centre, axis=0), axis=1)
-    return np.where(step > max_step_m * gaps, np.inf, gaps)
+    return np.linalg.norm(np.diff(centre, axis=0), axis=1)

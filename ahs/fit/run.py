@@ -265,13 +265,13 @@ def motion_warnings(data: Any) -> list[str]:
     (:func:`ahs.fit.data.motion_gaps`: their hands are too far apart)."""
     import numpy as np
 
-    from ahs.fit.data import keyframe_gaps, motion_gaps
+    from ahs.fit.data import hand_steps, keyframe_gaps, motion_gaps
 
-    gaps, cut = keyframe_gaps(data.stems), motion_gaps(data)
+    gaps, cut, steps = keyframe_gaps(data.stems), motion_gaps(data), hand_steps(data)
     out = []
     for i in np.flatnonzero(np.isinf(cut)):
         a, b = data.frames[i], data.frames[i + 1]
-        d = float(np.linalg.norm(np.median(b.points, axis=0) - np.median(a.points, axis=0)))
+        d = float(steps[i])
         far = f"{d:.2f} m" if d >= 1 else f"{100 * d:.0f} cm"
         out.append(f"{Path(data.source) / (b.stem + '.png')}: the hand is {far} from where it is in "
                    f"{a.stem}.png, {gaps[i]:g} video frame(s) before: too far for one motion, so the motion term "
