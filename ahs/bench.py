@@ -4,7 +4,9 @@
 one LM evaluation with Jacobian costs per frame: pose the control mesh, tessellate
 (W), rebuild the BVH, cast the rays, Dr.Jit per-ray derivatives, assign pixels to
 terms, residuals and the Jacobian rows of the frame) and, in the same run and on the
-same mesh, one BVH build alone; it prints their medians and ratio at the fitter's
+same mesh, one BVH build of the whole mesh alone (the unit: the fitter's own BVH
+holds only the faces turned to the camera, ``RenderEnergyConfig.cull_back_faces``, and
+its build is timed too); it prints their medians and ratio at the fitter's
 default resolution (stride 4: 160x120 for 640x480) and at full resolution, for a
 frame-iteration that rebuilds the BVH and for one that keeps it (the fitter rebuilds
 only when the surface moved by more than ``rebuild_px``), and the mean
@@ -34,7 +36,7 @@ first), fits each and reads the fit's ``result.json``:
   ``_solve_s`` / ``_reproject_s`` where the fitter records them (``"n/a"`` where it
   does not), ``render_evaluate_s`` / ``render_solve_s``;
 * the render stage's frame-iteration in the fit's own LM iterations (its start's
-  renders are set-up), in milliseconds and in BVH builds of the same mesh timed after
+  renders are set-up), in milliseconds and in BVH builds of the whole mesh timed after
   the fit, and the share of its renders that rebuilt the BVH (``ahs bench render``
   measures the same on short one-frame fits from starts drawn like the refinement's,
   :data:`SHORT_FIT_START_SD`);
@@ -76,7 +78,7 @@ def _median_ms(xs: list[float]) -> float:
 def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...] = (4, 1),
                  repeats: int = 20, threads: int | None = None, quiet: bool = False,
                  jacobian: str = "auto") -> dict[str, Any]:
-    """Time a render-and-compare frame-iteration against a BVH build of the same mesh.
+    """Time a render-and-compare frame-iteration against a BVH build of the whole mesh.
 
     Args:
         sensor: sensor preset of the simulated frame.
@@ -94,6 +96,7 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
     from ahs.fit.render import jacobian_mode
     from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
     from ahs.fit.metrics import true_params
+    from ahs.imaging.render import DepthRenderer
     from ahs.model.hand import load_hand
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
     from ahs.imaging.variant import ensure_variant
@@ -140,7 +143,13 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
             for _ in range(2):
                 frame_iteration(perturbed(1e-3), True)
             q0 = renderer.vertices("hand")
-            t_it, t_keep, t_bvh = [], [], []
+            # The unit: a BVH of the whole mesh.  The fitter's own BVH holds only the
+            # faces turned to the camera (RenderEnergyConfig.cull_back_faces), so its
+            # rebuilds cost less than one unit; both are timed.
+            full = DepthRenderer(prob.intr, stride)
+            full.add_mesh("hand", q0, prob.tess.triangles)
+            full.vertex_jacobian("hand")
+            t_it, t_keep, t_bvh, t_own = [], [], [], []
             n_rows = nnz = 0
             r0 = prob.counters["rebuilds"]
             for _ in range(repeats):
@@ -152,14 +161,18 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
                 t_keep.append(time.perf_counter() - ta)
                 q = q0 + rng.normal(0, 1e-6, q0.shape)
                 tb = time.perf_counter()
-                renderer.set_vertices("hand", q, rebuild=True)
+                full.set_vertices("hand", q, rebuild=True)
                 t_bvh.append(time.perf_counter() - tb)
+                tb = time.perf_counter()
+                renderer.set_vertices("hand", q, rebuild=True)
+                t_own.append(time.perf_counter() - tb)
         kept = 2 * repeats - (prob.counters["rebuilds"] - r0)
         h, w = renderer.shape
         row = {"stride": stride, "resolution": f"{w}x{h}", "rays": h * w, "jacobian": mode,
                "hand_pixels": int(a["n_rendered"]), "residual_rows": int(n_rows), "jacobian_nnz": int(nnz),
                "frame_iteration_ms": _median_ms(t_it), "frame_iteration_kept_bvh_ms": _median_ms(t_keep),
-               "kept_bvh": int(kept), "bvh_build_ms": _median_ms(t_bvh)}
+               "kept_bvh": int(kept), "bvh_build_ms": _median_ms(t_bvh), "bvh_build_fitter_ms": _median_ms(t_own),
+               "cull_back_faces": bool(prob.cfg.cull_back_faces)}
         row["ratio"] = row["frame_iteration_ms"] / row["bvh_build_ms"]
         row["ratio_kept_bvh"] = row["frame_iteration_kept_bvh_ms"] / row["bvh_build_ms"]
         row.update(_in_a_fit(model, data, truth, stride, level, jacobian, rng))
@@ -169,7 +182,10 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
             print(f"ahs bench render: {row['resolution']:>9} ({row['rays']} rays, {row['hand_pixels']} on the hand, "
                   f"{row['residual_rows']} residual rows, {mode} J): frame-iteration {row['frame_iteration_ms']:.1f} ms "
                   f"with a BVH rebuild ({row['ratio']:.2f} builds), {row['frame_iteration_kept_bvh_ms']:.1f} ms "
-                  f"keeping it ({row['ratio_kept_bvh']:.2f} builds); one BVH build {row['bvh_build_ms']:.1f} ms",
+                  f"keeping it ({row['ratio_kept_bvh']:.2f} builds); one BVH build of the whole mesh "
+                  f"{row['bvh_build_ms']:.1f} ms (the fitter's, "
+                  f"{'the faces turned to the camera' if row['cull_back_faces'] else 'the whole mesh'}: "
+                  f"{row['bvh_build_fitter_ms']:.1f} ms)",
                   flush=True)
             print(f"ahs bench render: {row['resolution']:>9} in a fit ({row['fit_runs']} short fits, "
                   f"{row['fit_iterations']} LM iterations from starts like the refinement's, "
@@ -584,7 +600,7 @@ def bench_fit(frames: Sequence[int] = (15, 5), method: str = "both", simulator: 
             doc = json.loads((out / "result.json").read_text(encoding="utf-8"))
             row = {**fit_row(n, wall, doc, spent.get("write_fit"), spent.get("truth_metrics")),
                    "simulate_s": sim_s}
-            if row["render_frames"] is not None:  # a BVH build of the same mesh, timed after the fit
+            if row["render_frames"] is not None:  # a BVH build of the whole mesh, timed after the fit
                 level = int(((doc.get("config") or {}).get("render") or {}).get("energy", {}).get("level", 3))
                 rf = row["render_frames"]
                 rf["bvh_build_ms"] = _bvh_build_ms(doc.get("handedness") or "left", level)
@@ -700,7 +716,7 @@ def fit_table(res: dict[str, Any]) -> str:
             rf = r.get("render_frames")
             cells.append("n/a" if not rf or "builds" not in rf else
                          f"{rf['frame_iteration_ms']:.1f} ms = {rf['builds']:.2f} builds")
-        out.append(line("  render frame-iteration (one BVH build of the mesh timed after the fit)", cells))
+        out.append(line("  render frame-iteration (in BVH builds of the whole mesh, timed after the fit)", cells))
         out.append(line("  render: share of renders that rebuilt the BVH",
                         ["n/a" if not r.get("render_frames") else f"{100 * r['render_frames']['rebuild_fraction']:.0f} %"
                          for r in runs]))

@@ -12,8 +12,10 @@ def test_bench_render_reports_frame_iterations_and_bvh_builds(tmp_path):
     res = bench_render(strides=(8,), repeats=2, quiet=True)
     row = res["rows"][0]
     assert row["resolution"] == "80x60" and row["jacobian"] == "explicit"
-    for key in ("frame_iteration_ms", "frame_iteration_kept_bvh_ms", "bvh_build_ms", "fit_frame_iteration_ms"):
+    for key in ("frame_iteration_ms", "frame_iteration_kept_bvh_ms", "bvh_build_ms", "bvh_build_fitter_ms",
+                "fit_frame_iteration_ms"):
         assert row[key] > 0, key
+    assert row["cull_back_faces"] is True  # the unit is the whole mesh; the fitter's BVH holds half
     assert row["ratio"] == row["frame_iteration_ms"] / row["bvh_build_ms"]
     assert 0 <= row["fit_rebuild_fraction"] <= 1 and row["kept_bvh"] >= 1
     # Several short fits, each of at least one iteration and one evaluation per iteration.

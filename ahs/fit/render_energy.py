@@ -170,6 +170,7 @@ class RenderEnergyConfig:
     sigma_px: float = 2.0
     silhouette_band: float = 0.0
     rebuild_px: float = 0.25
+    cull_back_faces: bool = True
     min_cosine: float = 0.3
     max_data_angle_deg: float = 90.0
     lambda_depth: float = 1.0
@@ -621,7 +622,7 @@ class RenderProblem:
         uv = project(q, self.intr, min_z=1e-6) / self.cfg.stride
         self.counters["renders"] += 1
         if "hand" not in r.names:
-            r.add_mesh("hand", q, self.tess.triangles)
+            r.add_mesh("hand", q, self.tess.triangles, cull_back_faces=self.cfg.cull_back_faces)
             self._rebuilt_uv[f] = uv
             self.counters["rebuilds"] += 1
         else:

@@ -22,6 +22,11 @@ Design (measurements in FACTS.md):
   rebuild=True)``, the default), because a rebuild costs 70-90 % of an iteration.  A
   fitter may take several small steps between rebuilds: the triangle each ray hits is
   then that of the last rebuild, while depth follows the current vertices.
+* A mesh added with ``cull_back_faces`` goes to the BVH with only its faces turned
+  towards the camera (the others' vertices not a number, which Embree and OptiX leave
+  out of a build): for a closed surface wound outwards the first hit is always such a
+  face, and the build costs about half.  The render fitter's hand does this; the
+  simulator's scenes (open walls, any winding) do not.
 * Plain AD misses the visibility (silhouette) term: gradients are those of the depth
   of the triangle hit, valid away from silhouettes.  A fitter needs an extra term for
   silhouettes (FACTS.md).
@@ -127,6 +132,15 @@ class VertexJacobian:
 class _MeshEntry:
     vertices: np.ndarray  # (V, 3) float64
     faces: np.ndarray  # (F, 3) int64
+    cull_back_faces: bool = False
+
+
+#: :meth:`DepthRenderer.add_mesh` ``cull_back_faces``: a face stays in the BVH unless its
+#: unit outward normal n and the unit direction c from the camera to its centre have
+#: ``n . c > BACK_FACE_COSINE``: faces within about 6 degrees of edge-on are kept, so
+#: that a face turning towards the camera between two rebuilds (the fitter keeps a BVH
+#: while the surface moves by less than a quarter pixel) is already there.
+BACK_FACE_COSINE = 0.1
 
 
 class DepthRenderer:
@@ -201,15 +215,26 @@ class DepthRenderer:
         """(F, 3) int64 faces of mesh ``name`` (a copy)."""
         return self._meshes[name].faces.copy()
 
-    def add_mesh(self, name: str, vertices: npt.ArrayLike, faces: npt.ArrayLike) -> int:
+    def add_mesh(self, name: str, vertices: npt.ArrayLike, faces: npt.ArrayLike,
+                 cull_back_faces: bool = False) -> int:
         """Add (or replace) a mesh; returns its id.  The BVH is rebuilt at the next render.
 
         Args:
             vertices: (V, 3) metres, camera frame.
             faces: (F, 3) vertex indices (any winding; normals are flipped to the camera).
+            cull_back_faces: leave the faces turned away from the camera out of the BVH
+                at each rebuild (see :data:`BACK_FACE_COSINE`).  Only for a closed
+                surface seen from outside whose faces are wound counter-clockwise seen
+                from outside (outward normals by the right-hand rule): a ray then meets
+                a face turned towards it first, so every hit is unchanged, and the BVH
+                holds about half the faces (measured on the hand's level-3
+                tessellation, 13896 faces, 2 threads: 10.0 -> 5.2 ms per build, the
+                same hits, triangles and depths).  The mesh goes to the BVH with its
+                own three vertices per face, those of a left-out face not a number
+                (Embree and OptiX drop such faces when they build).
         """
         v, f = _check_mesh(vertices, faces)
-        self._meshes[name] = _MeshEntry(v, f)
+        self._meshes[name] = _MeshEntry(v, f, bool(cull_back_faces))
         self._topology_dirty = True
         return self.mesh_id(name)
 
@@ -251,9 +276,7 @@ class DepthRenderer:
         if self._topology_dirty:
             self._build_scene()
         elif self._positions_dirty and self._scene is not None:
-            allv = np.concatenate([e.vertices for e in self._meshes.values()])
-            self._params[f"{self._SCENE_MESH}.vertex_positions"] = mi.Float(
-                allv.astype(np.float32).ravel())
+            self._params[f"{self._SCENE_MESH}.vertex_positions"] = mi.Float(self._scene_vertices())
             self._params.update()
             self._pos_dr = {n: mi.Float(e.vertices.astype(np.float32).ravel())
                             for n, e in self._meshes.items()}
@@ -265,18 +288,20 @@ class DepthRenderer:
         self._positions_dirty = False
         self._pos_dr = {n: mi.Float(e.vertices.astype(np.float32).ravel())
                         for n, e in self._meshes.items()}
-        nv = [len(e.vertices) for e in self._meshes.values()]
         nf = [len(e.faces) for e in self._meshes.values()]
-        self._voff = np.concatenate([[0], np.cumsum(nv)]).astype(np.int64)
         self._foff = np.concatenate([[0], np.cumsum(nf)]).astype(np.int64)
         if self._foff[-1] == 0:
             self._scene = self._params = None
             return
-        allv = np.concatenate([e.vertices for e in self._meshes.values()])
-        allf = np.concatenate([e.faces + o for e, o in zip(self._meshes.values(), self._voff)])
-        mesh = mi.Mesh(self._SCENE_MESH, len(allv), len(allf))
+        # The BVH's own vertex buffer: a culled mesh has three vertices per face.
+        sv = [3 * len(e.faces) if e.cull_back_faces else len(e.vertices) for e in self._meshes.values()]
+        soff = np.concatenate([[0], np.cumsum(sv)]).astype(np.int64)
+        allf = np.concatenate([(np.arange(3 * len(e.faces)).reshape(-1, 3) if e.cull_back_faces else e.faces) + o
+                               for e, o in zip(self._meshes.values(), soff)])
+        allv = self._scene_vertices()
+        mesh = mi.Mesh(self._SCENE_MESH, len(allv) // 3, len(allf))
         p = mi.traverse(mesh)
-        p["vertex_positions"] = mi.Float(allv.astype(np.float32).ravel())
+        p["vertex_positions"] = mi.Float(allv)
         p["faces"] = mi.UInt32(allf.astype(np.uint32).ravel())
         p.update()
         self._scene = mi.load_dict({"type": "scene", self._SCENE_MESH: mesh})
@@ -284,6 +309,33 @@ class DepthRenderer:
         # Local (per-mesh) faces for gathering from per-mesh position arrays.
         self._faces_local = {n: mi.UInt32(e.faces.astype(np.uint32).ravel())
                              for n, e in self._meshes.items()}
+
+    def _scene_vertices(self) -> np.ndarray:
+        """The BVH's vertex buffer, flat float32 (x y z per vertex): each mesh's stored
+        positions, or for a mesh with ``cull_back_faces`` three per face, those of the
+        faces turned away from the camera not a number."""
+        parts = []
+        for e in self._meshes.values():
+            if not e.cull_back_faces:
+                parts.append(e.vertices.astype(np.float32).ravel())
+                continue
+            # float32 and a hand-written cross product: 0.8 ms for 13896 faces
+            # (np.cross in float64: 2.0 ms), paid at every rebuild.
+            v = e.vertices.astype(np.float32)
+            p0, p1, p2 = v[e.faces[:, 0]], v[e.faces[:, 1]], v[e.faces[:, 2]]
+            e1, e2 = p1 - p0, p2 - p0
+            n = np.empty_like(e1)
+            n[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
+            n[:, 1] = e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]
+            n[:, 2] = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+            c = p0 + p1 + p2  # 3 x the centre: the direction from the camera (origin)
+            nc = np.einsum("ij,ij->i", n, c)
+            away = (nc > 0) & (nc * nc > BACK_FACE_COSINE ** 2 * np.einsum("ij,ij->i", n, n)
+                               * np.einsum("ij,ij->i", c, c))
+            p = np.stack([p0, p1, p2], axis=1)
+            p[away] = np.nan
+            parts.append(p.ravel())
+        return np.concatenate(parts) if parts else np.zeros(0, np.float32)
 
     # -- rendering --------------------------------------------------------------------
     def depth_ad(self, vertices: Mapping[str, Any] | None = None) -> ADDepth:

@@ -398,3 +398,66 @@ def test_an_old_llvm_is_one_line_saying_how_to_fix_it(tmp_path):
     assert r.returncode == 2, r.stderr
     assert r.stderr.count("\n") == 1 and "Dr.Jit loaded LLVM 15" in r.stderr
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("hand", ["left", "right"])
+def test_back_face_culling_keeps_every_hit_of_a_posed_hand(hand, rng):
+    """A BVH of only the faces turned to the camera (about half) finds the same first
+    hit, triangle and depth for every ray as the full BVH, in poses seen from the palm,
+    the side and the back; and the hand's faces are wound outwards (the culling's
+    premise), for both hands."""
+    from ahs.model.hand import load_hand
+    from ahs.model.pose_prior import sample_pose
+
+    model = load_hand(hand)
+    tess = model.tessellation(3)
+    q0 = tess.W @ model.template.vertices
+    p = q0[tess.triangles]
+    volume = np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6
+    assert volume > 0  # outward normals by the right-hand rule
+    intr = load_preset("sr300").intrinsics
+    culled = 0.0
+    for k in range(3):
+        theta = sample_pose(model.limits, rng, spread=0.8)
+        theta[:3] = rng.normal(size=3) * 1.5
+        X = model.pose(theta).points
+        q = tess.W @ X
+        q = q - q.mean(axis=0) + [0.01, -0.02, 0.45]
+        full, half = DepthRenderer(intr, stride=2), DepthRenderer(intr, stride=2)
+        full.add_mesh("hand", q, tess.triangles)
+        half.add_mesh("hand", q, tess.triangles, cull_back_faces=True)
+        a, b = full.render(), half.render()
+        assert a.mask.sum() > 500
+        np.testing.assert_array_equal(b.mask, a.mask)
+        np.testing.assert_array_equal(b.triangle, a.triangle)
+        np.testing.assert_array_equal(b.depth, a.depth)
+        ja, jb = full.vertex_jacobian("hand"), half.vertex_jacobian("hand")
+        np.testing.assert_array_equal(jb.ray, ja.ray)
+        np.testing.assert_array_equal(jb.d_vertices, ja.d_vertices)
+        # A moved surface without a rebuild: the depth follows it on the same faces.
+        half.set_vertices("hand", q + [0, 0, 0.01], rebuild=False)
+        full.set_vertices("hand", q + [0, 0, 0.01], rebuild=False)
+        np.testing.assert_array_equal(half.render().depth, full.render().depth)
+        culled += np.isnan(half._scene_vertices()).reshape(-1, 9)[:, 0].mean() / 3
+    assert 0.35 < culled < 0.65  # about half the faces left out of the BVH
+
+
+def test_back_face_culling_sees_a_mesh_behind_and_rebuilds(rng):
+    """Culled and full BVHs agree with another (unculled) mesh behind the culled one,
+    after a rebuild that turns the culled mesh round."""
+    V, F = ellipsoid_mesh([0.0, 0.0, 0.8], [0.08, 0.05, 0.04])
+    W_, WF = wall_mesh(1.0)
+    out = []
+    for cull in (False, True):
+        r = DepthRenderer(SMALL)
+        r.add_mesh("ball", V, F, cull_back_faces=cull)
+        r.add_mesh("wall", W_, WF)
+        first = r.render()
+        R = rot(0.3, 2.0)
+        r.set_vertices("ball", (V - [0, 0, 0.8]) @ R.T + [0.02, 0, 0.8])
+        out.append((first, r.render()))
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(b.mesh_id, a.mesh_id)
+        np.testing.assert_array_equal(b.triangle, a.triangle)
+        np.testing.assert_allclose(b.depth, a.depth, rtol=0, atol=1e-7)
+    assert (out[0][1].mesh_id == 0).sum() > 50 and (out[0][1].mesh_id == 1).sum() > 100
