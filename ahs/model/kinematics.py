@@ -242,13 +242,14 @@ def exp_map_derivatives(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _chain(
-    skel: Skeleton, phi: np.ndarray, q: np.ndarray, with_jac: bool
+    skel: Skeleton, phi: np.ndarray, q: np.ndarray, with_jac: bool, phi_jac: bool = True
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Chained rest-frame transforms ``C_b`` (B, 4, 4) and their derivatives.
 
     ``q`` is ``kappa[1:]`` (B + 1,): the bone-length scales ``beta`` then the palm
     width ``w``.  Returns ``C``, ``dC_dphi`` (B, B-1, 3, 4, 4) and ``dC_dq``
-    (B, B + 1, 4, 4) (``None`` when ``with_jac`` is false).  ``phi`` is (B-1, 3).
+    (B, B + 1, 4, 4) (``None`` when ``with_jac`` is false; ``dC_dphi`` also when
+    ``phi_jac`` is: the rest chain needs only ``dC_dq``).  ``phi`` is (B-1, 3).
     ``C_b = C_p L_b`` with ``L_b = [R_hat_b exp(phi_b) | S_p(beta_p, w) t_hat_b]``;
     evaluated one tree level at a time (all bones of a level at once).
     """
@@ -257,7 +258,8 @@ def _chain(
     R_hat, t_hat = skel.local_rest()
     X = skel.width_axes()
     par = skel.parents
-    if with_jac:
+    phi_jac = with_jac and phi_jac
+    if phi_jac:
         Rphi, dRphi = exp_map_derivatives(phi)
     else:
         Rphi, dRphi = exp_map(phi), None
@@ -274,18 +276,20 @@ def _chain(
     C[0] = L[0]
     dCp = dCb = None
     if with_jac:
-        dCp = np.zeros((B, B - 1, 3, 4, 4))
         dCb = np.zeros((B, B + 1, 4, 4))
+    if phi_jac:
+        dCp = np.zeros((B, B - 1, 3, 4, 4))
         dL = np.zeros((B - 1, 3, 4, 4))
         dL[:, :, :3, :3] = np.einsum("bij,bkjl->bkil", R_hat[1:], dRphi)
     for lv in _levels(par):
         p = par[lv]
         C[lv] = C[p] @ L[lv]
+        if phi_jac:
+            dCp[lv] = dCp[p] @ L[lv][:, None, None]
+            dCp[lv, lv - 1] += C[p][:, None] @ dL[lv - 1]
         if with_jac:
             # d(C_p L) = dC_p L + C_p dL; dL is non-zero for phi_b, beta_p and w only.
-            dCp[lv] = dCp[p] @ L[lv][:, None, None]
             dCb[lv] = dCb[p] @ L[lv][:, None]
-            dCp[lv, lv - 1] += C[p][:, None] @ dL[lv - 1]
             dLb = np.zeros((len(lv), 4, 4))
             dLb[:, 1, 3] = t_hat[lv, 1]
             dCb[lv, p] += C[p] @ dLb
@@ -358,7 +362,7 @@ def rest_chain(skel: Skeleton, kappa: np.ndarray, jacobian: bool = True):
     """The rest-pose chain ``C_b(0, kappa)`` and its bone-length derivatives, for reuse
     across the frames of one shape (:func:`skinning_transforms` ``rest=``)."""
     _, _, phi, _, beta = _split(skel, identity_pose(skel.n_bones), kappa)
-    C0, _, dC0b = _chain(skel, np.zeros_like(phi), beta, jacobian)
+    C0, _, dC0b = _chain(skel, np.zeros_like(phi), beta, jacobian, phi_jac=False)
     return C0, dC0b
 
 
@@ -372,7 +376,7 @@ def _rest_chain_cached(skel: Skeleton, beta: np.ndarray, with_jac: bool):
     c = _REST_CACHE[0]
     if c is not None and c[0] is skel and (c[2] or not with_jac) and np.array_equal(c[1], beta):
         return c[3][0], (c[3][1] if with_jac else None)
-    C0, _, dC0b = _chain(skel, np.zeros((skel.n_bones - 1, 3)), beta, with_jac)
+    C0, _, dC0b = _chain(skel, np.zeros((skel.n_bones - 1, 3)), beta, with_jac, phi_jac=False)
     for a in (C0, dC0b):
         if a is not None:
             a.setflags(write=False)
@@ -515,7 +519,7 @@ def retarget(
     B = skel.n_bones
     kappa = np.asarray(kappa, dtype=np.float64)
     _, _, phi0, s, q = _split(skel, identity_pose(B), kappa)
-    C, _, dCb = _chain(skel, phi0, q, jacobian)
+    C, _, dCb = _chain(skel, phi0, q, jacobian, phi_jac=False)
     C1, _, _ = _chain(skel, phi0, np.ones(B + 1), False)
     C1inv = np.linalg.inv(C1)
     Xw = skel.width_axes()
