@@ -7,7 +7,7 @@ terms, residuals and the Jacobian rows of the frame) and, in the same run and on
 same mesh, one BVH build of the whole mesh alone (the unit: the fitter's own BVH
 holds only the faces turned to the camera, ``RenderEnergyConfig.cull_back_faces``, and
 its build is timed too); it prints their medians and ratio at the fitter's
-default resolution (stride 4: 160x120 for 640x480) and at full resolution, for a
+default resolution (stride 2: 320x240 for 640x480), at stride 4 and at full resolution, for a
 frame-iteration that rebuilds the BVH and for one that keeps it (the fitter rebuilds
 only when the surface moved by more than ``rebuild_px``), and the mean
 frame-iteration of short fits, which mix the two as the fitter does (one frame, from
@@ -75,7 +75,7 @@ def _median_ms(xs: list[float]) -> float:
     return float(np.median(xs) * 1e3)
 
 
-def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...] = (4, 1),
+def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...] = (2, 4, 1),
                  repeats: int = 20, threads: int | None = None, quiet: bool = False,
                  jacobian: str = "auto") -> dict[str, Any]:
     """Time a render-and-compare frame-iteration against a BVH build of the whole mesh.
@@ -110,9 +110,10 @@ def bench_render(sensor: str = "sr300", level: int = 3, strides: tuple[int, ...]
         data = prepare_data(Path(tmp) / "seq", n_points=400)
     model = load_hand(gt["handedness"])
     truth = true_params(model, gt)
-    rng = np.random.default_rng(0)
     rows = []
     for stride in strides:
+        # Each stride its own draws: its numbers do not depend on which others were asked.
+        rng = np.random.default_rng([0, stride])
         cfg = RenderEnergyConfig(stride=stride, level=level)
         prob = RenderProblem(model, data, truth, cfg)
         state = prob.initial_state(truth)

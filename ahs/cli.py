@@ -190,8 +190,9 @@ def _build_parser() -> argparse.ArgumentParser:
     br.add_argument("--sensor", default="sr300", choices=sensors,
                     help="sensor preset of the simulated frame: %(choices)s (default %(default)s)")
     br.add_argument("--level", type=int, default=3, help="tessellation level of the rendered surface (default 3)")
-    br.add_argument("--strides", type=int, nargs="+", default=[4, 1],
-                    help="render strides to measure (default 4 1: 160x120 and full resolution)")
+    br.add_argument("--strides", type=int, nargs="+", default=[2, 4, 1],
+                    help="render strides to measure (default 2 4 1: the fitter's 320x240, 160x120 and full "
+                         "resolution)")
     br.add_argument("--repeats", type=int, default=20, help="timed repetitions (default 20)")
     br.add_argument("--threads", type=int, default=None, help="Dr.Jit threads (default: all cores)")
     br.add_argument("--jacobian", default="auto", choices=JACOBIANS,

@@ -64,7 +64,10 @@ class RenderConfig:
         mu0: initial LM damping (relative to diag(J^T J)).
         ftol: stop when an accepted step lowers the energy by less than ftol * E.
         coarse_stride: when the energy's stride is finer than this, converge at this
-            stride first (coarse to fine); 0 disables.
+            stride first (coarse to fine); 0 disables.  2: the default stride (2) fits
+            directly (from 4 first, on the training subjects, it reached the same
+            accuracy in twice the time: see ``RenderEnergyConfig.stride``), full
+            resolution converges at 2 first.
         max_rejections: stop after this many consecutive rejected steps (visibility
             makes the energy piecewise smooth: near the optimum, steps keep failing at
             ever larger damping).
@@ -80,7 +83,7 @@ class RenderConfig:
     mu0: float = 1e-3
     ftol: float = 1e-5
     max_rejections: int = 4
-    coarse_stride: int = 4
+    coarse_stride: int = 2
     energy: RenderEnergyConfig = field(default_factory=RenderEnergyConfig)
 
     def __post_init__(self) -> None:

@@ -112,8 +112,20 @@ class RenderEnergyConfig:
     """Weights and widths of the render-and-compare energy.
 
     Attributes:
-        stride: render every ``stride``-th pixel (rows and columns); 4 gives 160x120
-            rays for a 640x480 sensor.
+        stride: render every ``stride``-th pixel (rows and columns); 2 gives 320x240
+            rays for a 640x480 sensor.  2, not 4: at the studies' 0.7 m a hand covers
+            2300-6000 pixels of a 640x480 or 512x424 frame, so stride 4 left 150-375
+            on it, and a finger 2-3 pixels wide.  Measured on the training subjects
+            (100-105, 15 frames, 500 points, ``both``, the refinement started from the
+            same correspondence fits), stride 4 -> 2: reference simulator rest model
+            0.692 -> 0.656 mm, bone MAE 1.566 -> 1.580 mm, posed surfaces 1.415 ->
+            1.251 mm (better on all 6), render stage 7.6 -> 8.5 s; template simulator
+            rest 0.378 -> 0.373 mm, bone MAE 0.754 -> 0.665 mm, posed 0.773 -> 0.612
+            mm, 5.2 -> 9.4 s.  Stride 3 (coarse to fine from 4): reference rest 0.655,
+            bone 1.511, posed 1.348 mm; stride 2 coarse to fine from 4: 0.655 / 1.522 /
+            1.246 mm in 19.1 s.  A frame-iteration at stride 2 costs about 1.4 BVH
+            builds of the mesh against 0.95 at stride 4 (``ahs bench render``): the
+            rows, their Jacobian and the closest points grow with the pixels.
         level: limit-surface samples per patch edge of the rendered tessellation
             (3: 13,896 triangles, the level the fit's surfaces are written at).
         sigma_depth: robust kernel width of the depth and points terms, cm.  0.1 cm is
@@ -162,7 +174,7 @@ class RenderEnergyConfig:
             data, normal and silhouette weights are not used here).
     """
 
-    stride: int = 4
+    stride: int = 2
     level: int = 3
     sigma_depth: float = 0.1
     kernel: str = "cauchy"

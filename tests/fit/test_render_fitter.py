@@ -140,7 +140,7 @@ def test_fit_cli_methods_write_the_contract_outputs(sim, tmp_path, method):
     assert {"E_d2m_mm", "E_m2d_px", "gt"} <= set(doc["metrics"])
     assert (out / "rest.ply").is_file() and (out / "control.ply").is_file()
     assert sorted(p.stem for p in (out / "frames").glob("*.ply")) == list(doc["stems"])
-    assert doc["config"]["render"]["energy"]["stride"] == 4
+    assert doc["config"]["render"]["energy"]["stride"] == 2
     if method == "both":
         st = doc["metrics"]["stages"]
         assert set(st) == {"correspondence", "render"}
@@ -151,8 +151,11 @@ def test_fit_cli_methods_write_the_contract_outputs(sim, tmp_path, method):
 def test_fine_strides_run_coarse_to_fine(sim):
     _, model, data, truth = sim
     start = _perturbed(truth, seed=5)
-    cfg = RenderConfig(iterations=3, unknowns=("theta",), energy=RenderEnergyConfig(stride=2))
+    cfg = RenderConfig(iterations=3, unknowns=("theta",), coarse_stride=4, energy=RenderEnergyConfig(stride=2))
     out = RenderFitter(cfg).fit(model, data, start)
     assert "render_coarse" in out.extra and out.extra["render"]["resolution"] == [240, 320]
     assert out.extra["render_coarse"]["resolution"] == [120, 160]
     assert len(out.history) == out.extra["render_coarse"]["iterations"] + out.extra["render"]["iterations"]
+    # The default stride (2) is the default coarse stride: it fits directly.
+    out = RenderFitter(RenderConfig(iterations=2, unknowns=("theta",))).fit(model, data, start)
+    assert "render_coarse" not in out.extra and out.extra["render"]["resolution"] == [240, 320]
