@@ -36,7 +36,7 @@ from ahs.fit.lm import LMConfig, minimise
 from ahs.fit.render_energy import RenderEnergyConfig, RenderProblem
 from ahs.fit.types import JACOBIANS, FitData, FitOutcome, FitParams
 
-__all__ = ["RenderConfig", "RenderFitter", "jacobian_mode"]
+__all__ = ["RenderConfig", "RenderFitter", "adapted_stride", "jacobian_mode"]
 
 
 def jacobian_mode(requested: str, prob: RenderProblem, max_rows: int = 3000) -> str:
@@ -45,6 +45,20 @@ def jacobian_mode(requested: str, prob: RenderProblem, max_rows: int = 3000) -> 
         return requested
     rows = max((int(t.hand.sum()) for t in prob.targets), default=0)
     return "explicit" if rows <= max_rows else "operator"
+
+
+def adapted_stride(cfg: "RenderConfig", data: FitData) -> int:
+    """The stride the fit renders at: ``cfg.energy.stride``, or with ``jacobian`` "auto"
+    the finest coarser one, up to ``cfg.max_stride``, at which no frame's hand has more
+    than ``cfg.explicit_max_rows`` pixels (see :class:`RenderConfig` ``max_stride``)."""
+    from ahs.fit.render_energy import hand_pixels
+
+    s = cfg.energy.stride
+    if cfg.jacobian != "auto" or cfg.max_stride <= s or not data.frames:
+        return s
+    while s < cfg.max_stride and max(hand_pixels(data, s)) > cfg.explicit_max_rows:
+        s += 1
+    return s
 
 
 @dataclass(frozen=True)
@@ -68,6 +82,16 @@ class RenderConfig:
             directly (from 4 first, on the training subjects, it reached the same
             accuracy in twice the time: see ``RenderEnergyConfig.stride``), full
             resolution converges at 2 first.
+        max_stride: with ``jacobian`` "auto", a stride at which the largest frame's hand
+            has more than ``explicit_max_rows`` pixels is made coarser, up to this, so
+            that the fit keeps the explicit Gauss-Newton step: at the default stride 2
+            a hand of more than about 12000 pixels (closer than about 0.45 m to a
+            640x480 camera) would take the matrix-free CG step, and on ``ahs bench
+            fit``'s sequence that step reached its 500-iteration limit at 4 s a step
+            (the fit took 122 s; the studies' hands, at 0.7 m, have at most about 1500
+            pixels at stride 2 and are not affected).  A stride coarser than the
+            configured one is recorded in ``extra["render"]["stride"]``.  0 (or any
+            value not above the stride): never coarsen.
         max_rejections: stop after this many consecutive rejected steps (visibility
             makes the energy piecewise smooth: near the optimum, steps keep failing at
             ever larger damping).
@@ -84,6 +108,7 @@ class RenderConfig:
     ftol: float = 1e-5
     max_rejections: int = 4
     coarse_stride: int = 2
+    max_stride: int = 4
     energy: RenderEnergyConfig = field(default_factory=RenderEnergyConfig)
 
     def __post_init__(self) -> None:
@@ -96,6 +121,8 @@ class RenderConfig:
             raise ValueError(f"unknowns must be a non-empty subset of core, kappa, theta; got {list(self.unknowns)}")
         if self.coarse_stride < 0:
             raise ValueError(f"coarse_stride must be >= 0, got {self.coarse_stride}")
+        if not 0 <= self.max_stride <= 64:
+            raise ValueError(f"max_stride must be 0..64, got {self.max_stride}")
         if not self.time_budget_s > 0 or not self.mu0 > 0 or not self.ftol >= 0:
             raise ValueError("time_budget_s and mu0 must be > 0 (leave time_budget_s out for no budget), "
                              "ftol >= 0")
@@ -132,6 +159,12 @@ class RenderFitter:
 
         t0 = time.perf_counter()
         cfg = self.config
+        stride = adapted_stride(cfg, data)
+        if stride != cfg.energy.stride:
+            fine = dataclasses.replace(cfg, max_stride=0, energy=dataclasses.replace(cfg.energy, stride=stride))
+            out = RenderFitter(fine, self.callback).fit(model, data, init)
+            return dataclasses.replace(out, extra={**out.extra, "render": {
+                **out.extra["render"], "stride": {"configured": cfg.energy.stride, "used": stride}}})
         coarse = None
         if 0 < cfg.coarse_stride and cfg.energy.stride < cfg.coarse_stride:
             ccfg = dataclasses.replace(cfg, energy=dataclasses.replace(cfg.energy, stride=cfg.coarse_stride),

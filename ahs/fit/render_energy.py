@@ -97,7 +97,7 @@ from ahs.model import kinematics as kin
 from ahs.model import nearest
 from ahs.imaging.camera import Intrinsics, project, ray_directions
 
-__all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "RenderProblem", "RENDER_TERMS",
+__all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "hand_pixels", "RenderProblem", "RENDER_TERMS",
            "padded_rows", "triangle_supports"]
 
 #: The render-and-compare data terms, in row order (priors follow, as in :data:`ahs.fit.energy.TERMS`).
@@ -236,6 +236,18 @@ class FrameTarget:
     weight: float
     cosine: np.ndarray
     data: np.ndarray
+
+
+def hand_pixels(data: FitData, stride: int) -> list[int]:
+    """Per frame, the observed hand pixels at ``stride`` (the rows of its data terms
+    before the steepness cut; as :func:`frame_targets` counts them)."""
+    out = []
+    for fr in data.frames:
+        z = np.asarray(fr.depth, dtype=np.float64)
+        full = np.asarray(fr.mask, dtype=bool) & (z > 0)
+        full &= ~flying_pixels(z, full)
+        out.append(int(full[::stride, ::stride].sum()))
+    return out
 
 
 def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:

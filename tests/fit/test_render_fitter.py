@@ -159,3 +159,37 @@ def test_fine_strides_run_coarse_to_fine(sim):
     # The default stride (2) is the default coarse stride: it fits directly.
     out = RenderFitter(RenderConfig(iterations=2, unknowns=("theta",))).fit(model, data, start)
     assert "render_coarse" not in out.extra and out.extra["render"]["resolution"] == [240, 320]
+
+
+def test_a_hand_too_big_for_the_explicit_step_is_rendered_coarser(sim):
+    """adapted_stride keeps the explicit Gauss-Newton step: the finest stride from the
+    configured one up to max_stride at which no frame's hand exceeds explicit_max_rows
+    pixels; unchanged with a forced Jacobian form or max_stride 0; and the fit records
+    the stride it used."""
+    import dataclasses
+
+    from ahs.fit.render import adapted_stride
+    from ahs.fit.render_energy import hand_pixels
+    from ahs.fit.types import FitData, FrameData
+
+    _, model, data, truth = sim
+    h, w = data.intrinsics.height, data.intrinsics.width
+    mask = np.zeros((h, w), bool)
+    mask[h // 2 - 60:h // 2 + 60, w // 2 - 100:w // 2 + 100] = True  # 24000 pixels
+    depth = np.where(mask, 0.45, 0.0)
+    big = FitData(data.intrinsics, data.handedness,
+                  (FrameData("000", np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), mask, depth),))
+    counts = {s: hand_pixels(big, s)[0] for s in (2, 3, 4)}
+    assert counts[2] > 3000 and counts[3] <= 3000  # 6000, 2680
+    cfg = RenderConfig()
+    assert cfg.energy.stride == 2 and adapted_stride(cfg, big) == 3
+    assert adapted_stride(dataclasses.replace(cfg, explicit_max_rows=2000), big) == 4
+    assert adapted_stride(dataclasses.replace(cfg, explicit_max_rows=100), big) == 4  # no coarser than max_stride
+    assert adapted_stride(dataclasses.replace(cfg, jacobian="operator"), big) == 2
+    assert adapted_stride(dataclasses.replace(cfg, max_stride=0), big) == 2
+    assert max(hand_pixels(data, 2)) <= 3000 and adapted_stride(cfg, data) == 2  # the test hand: as configured
+    # A fit whose hand is over the row budget at stride 2 renders at the next stride and says so.
+    small = dataclasses.replace(cfg, iterations=1, unknowns=("theta",), explicit_max_rows=max(hand_pixels(data, 2)) - 1)
+    out = RenderFitter(small).fit(model, data, truth)
+    assert out.extra["render"]["stride"] == {"configured": 2, "used": 3}
+    assert out.extra["render"]["resolution"] == list(data.intrinsics.strided_shape(3))
