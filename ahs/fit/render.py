@@ -51,12 +51,13 @@ def adapted_stride(cfg: "RenderConfig", data: FitData) -> int:
     """The stride the fit renders at: ``cfg.energy.stride``, or with ``jacobian`` "auto"
     the finest coarser one, up to ``cfg.max_stride``, at which no frame's hand has more
     than ``cfg.explicit_max_rows`` pixels (see :class:`RenderConfig` ``max_stride``)."""
-    from ahs.fit.render_energy import hand_pixels
+    from ahs.fit.render_energy import observed_hand
 
     s = cfg.energy.stride
     if cfg.jacobian != "auto" or cfg.max_stride <= s or not data.frames:
         return s
-    while s < cfg.max_stride and max(hand_pixels(data, s)) > cfg.explicit_max_rows:
+    masks = [observed_hand(fr) for fr in data.frames]  # once, for every stride tried
+    while s < cfg.max_stride and max(int(m[::s, ::s].sum()) for m in masks) > cfg.explicit_max_rows:
         s += 1
     return s
 

@@ -97,7 +97,7 @@ from ahs.model import kinematics as kin
 from ahs.model import nearest
 from ahs.imaging.camera import Intrinsics, project, ray_directions
 
-__all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "hand_pixels", "RenderProblem", "RENDER_TERMS",
+__all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "hand_pixels", "observed_hand", "RenderProblem", "RENDER_TERMS",
            "padded_rows", "triangle_supports"]
 
 #: The render-and-compare data terms, in row order (priors follow, as in :data:`ahs.fit.energy.TERMS`).
@@ -238,16 +238,18 @@ class FrameTarget:
     data: np.ndarray
 
 
+def observed_hand(frame: Any) -> np.ndarray:
+    """(H, W) bool full-resolution hand pixels of a frame that the data terms use: its
+    mask, with valid depth, flying pixels removed."""
+    z = np.asarray(frame.depth, dtype=np.float64)
+    full = np.asarray(frame.mask, dtype=bool) & (z > 0)
+    return full & ~flying_pixels(z, full)
+
+
 def hand_pixels(data: FitData, stride: int) -> list[int]:
     """Per frame, the observed hand pixels at ``stride`` (the rows of its data terms
     before the steepness cut; as :func:`frame_targets` counts them)."""
-    out = []
-    for fr in data.frames:
-        z = np.asarray(fr.depth, dtype=np.float64)
-        full = np.asarray(fr.mask, dtype=bool) & (z > 0)
-        full &= ~flying_pixels(z, full)
-        out.append(int(full[::stride, ::stride].sum()))
-    return out
+    return [int(observed_hand(fr)[::stride, ::stride].sum()) for fr in data.frames]
 
 
 def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
@@ -258,8 +260,7 @@ def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
     out = []
     for fr in data.frames:
         z = np.asarray(fr.depth, dtype=np.float64)
-        full = np.asarray(fr.mask, dtype=bool) & (z > 0)
-        full &= ~flying_pixels(z, full)
+        full = observed_hand(fr)
         zs = z[::k, ::k]
         hand = full[::k, ::k]
         cos = _cosines(z, full, intr, k)
