@@ -561,8 +561,8 @@ class RenderProblem:
         self.layout = self.prior.layout
         self.tess = model.tessellation(cfg.level)
         self.W = sp.csr_matrix(self.tess.W)
-        self.sup_cols, self.sup_w = _supports(model.handedness, cfg.level, self.W, self.tess.triangles,
-                                              getattr(model, "surface_kind", "loop"))
+        self.sup = _supports(model.handedness, cfg.level, self.W, self.tess.triangles,
+                             getattr(model, "surface_kind", "loop"))
         self.Wb = np.asarray(self.W @ np.asarray(model.template.weights, dtype=np.float64))  # (T, B)
         self.vert_tris = nearest.vertex_triangles(self.tess.triangles, self.W.shape[0])
         st = state_from_params(init, np.zeros(0, np.int64), np.zeros((0, 2)), True, model)
@@ -842,6 +842,12 @@ class RenderProblem:
             # A row's support lists a control vertex once per patch it reaches: summed
             # here, J^T J costs a third less (15 frames: 0.73 s against 1.09 s).
             J.sum_duplicates()
+            # Half of what remains are exact zeros: the pose and shape columns of the
+            # joints that are not ancestors of the row's bones (a fixed-width row holds
+            # all 85 of them) and the supports' padding.  Dropped, J^T J costs half
+            # (bench fit's 15 frames, stride 3: 300 -> 160 ms per Gram matrix; stride 2:
+            # 589 -> 298 ms; the same matrix to the last bit) for 3-5 ms here.
+            J.eliminate_zeros()
             out["J"] = J
         elif mode == "operator":
             op = JacobianOperator(lins, sp.csr_matrix(pe["J"]), n, lay)
@@ -909,6 +915,11 @@ class RenderProblem:
         its triangle's support (``u = sum_k b_k W[t_k, j_s]``), and
         ``X_j = sum_b w_jb M_b [v_j; 1]``, so ``d r / d theta = <c (x) a, d M / d theta>``
         with ``a_b = sum_s u_s w_{j_s b} [v_{j_s}; 1]``, and ``d r / d v_j = u_j c^T R_j``.
+
+        Each row holds its triangle's own support (:class:`Supports`, 13 control
+        vertices on average at level 3, not the 24 of the widest) and all pose and
+        shape columns, those of joints that are not ancestors of its bones as zeros
+        (:meth:`evaluate` drops them).  No column repeats within a row.
         """
         lay = self.layout
         nr = len(tri)
@@ -916,39 +927,59 @@ class RenderProblem:
             return sp.csr_matrix((0, n_cols))
         Vf = state.core + self.rest_delta[f]
         M, dMt, dMk = self.skinning(state, f)
-        cols_ = self.sup_cols[tri]  # (n, K)
-        K = cols_.shape[1]
-        # (Large 2-D operations only: numpy's batched small matmuls cost a call per row.)
-        u = np.sum(bary[:, :, None] * self.sup_w[tri], axis=1)  # (n, K)
-        cols, vals = [], []
-        if "theta" in lay.offsets or "kappa" in lay.offsets:
+        sup = self.sup
+        cnt = sup.count[tri]  # (n,) support size of each row
+        tot = int(cnt.sum())
+        first = np.cumsum(cnt) - cnt  # each row's first entry among the tot
+        row = np.repeat(np.arange(nr), cnt)  # (tot,)
+        pos = np.arange(tot) + np.repeat(sup.start[tri] - first, cnt)
+        ids = sup.ids[pos]  # (tot,) control vertex of each entry
+        # (Coordinates as rows, (3, tot): numpy's gathers and products over contiguous
+        # rows cost a quarter of those over (tot, 3) columns here.)
+        wt, bt = sup.weights_t, np.ascontiguousarray(bary.T)  # W[t_k, j] of the three corners; b_k
+        u = bt[0][row] * wt[0][pos] + bt[1][row] * wt[1][pos] + bt[2][row] * wt[2][pos]  # (tot,) sum_k b_k W[t_k, j]
+        blocks_v, blocks_c, widths = [], [], []
+        pk = [(name, dM) for name, dM in (("theta", dMt), ("kappa", dMk)) if name in lay.offsets]
+        if pk:
             Vh = np.concatenate([Vf, np.ones((len(Vf), 1))], axis=1)
             wv = (self.weights[:, :, None] * Vh[:, None, :]).reshape(len(Vf), -1)  # (M, B*4)
-            U = sp.csr_matrix((u.ravel(), cols_.ravel(), np.arange(nr + 1, dtype=np.int64) * K),
-                              shape=(nr, len(Vf)))
+            U = sp.csr_matrix((u, ids, np.concatenate([[0], np.cumsum(cnt)])), shape=(nr, len(Vf)))
             a = np.asarray(U @ wv)  # (n, B*4): sum_s u_s w_sb [v_s; 1]
-            # d r / d p = sum_i c_i sum_(b,j) a_bj dM[b, p, i, j]: three GEMMs.
-            for name, dM in (("theta", dMt), ("kappa", dMk)):
-                if name not in lay.offsets:
-                    continue
-                P = dM.shape[1]
-                Dm = dM.transpose(2, 0, 3, 1).reshape(3, self.B * 4, P)  # (i, (b, j), p)
-                J = c[:, 0:1] * (a @ Dm[0]) + c[:, 1:2] * (a @ Dm[1]) + c[:, 2:3] * (a @ Dm[2])
-                start = lay.offsets[name] + (f * P if name == "theta" else 0)
-                cols.append(np.broadcast_to(start + np.arange(P), (nr, P)))
-                vals.append(J)
+            # d r / d p = sum_(i,b,j) c_i a_bj dM[b, p, i, j]: one GEMM of (c (x) a) over
+            # all pose and shape columns (three per coordinate cost 1.2x more), in single
+            # precision: half the time, and c (Dr.Jit's depth derivatives) is single
+            # precision already; residuals and steps stay double.
+            dM = np.concatenate([d for _, d in pk], axis=1)  # (B, P, 3, 4)
+            Dm = dM.transpose(2, 0, 3, 1).reshape(3 * self.B * 4, -1).astype(np.float32)  # ((i, b, j), p)
+            ca = (c.astype(np.float32)[:, :, None] * a.astype(np.float32)[:, None, :]).reshape(nr, -1)
+            blocks_v.append(ca @ Dm)  # (n, P)
+            cols_pk = [lay.offsets[name] + (f * d.shape[1] if name == "theta" else 0) + np.arange(d.shape[1])
+                       for name, d in pk]
+            blocks_c.append(np.concatenate(cols_pk))
+            widths.append(Dm.shape[1])
+        P = sum(widths)
+        per_row = np.full(nr, P, dtype=np.int64) + (3 * cnt if "core" in lay.offsets else 0)
+        indptr = np.concatenate([[0], np.cumsum(per_row)])
+        nnz = int(indptr[-1])
+        idx_t = np.int32 if max(nnz, n_cols) < 2**31 else np.int64  # scipy's own choice: no conversion
+        indptr = indptr.astype(idx_t)
+        data = np.empty(nnz)
+        indices = np.empty(nnz, dtype=idx_t)
+        if P:
+            at = (indptr[:-1, None] + np.arange(P)).ravel()
+            data[at] = blocks_v[0].ravel()
+            indices[at] = np.tile(blocks_c[0], nr)
         if "core" in lay.offsets:
-            R = self._blend(M)[:, :, :3]  # (M, 3, 3)
-            G = R.reshape(-1, 9)[cols_]  # (n, K, 9)
-            cR = (c[:, None, 0:1] * G[..., 0:3] + c[:, None, 1:2] * G[..., 3:6]
-                  + c[:, None, 2:3] * G[..., 6:9])  # (n, K, 3): c^T R_s
-            cols.append((lay.offsets["core"] + 3 * cols_[:, :, None] + np.arange(3)).reshape(nr, 3 * K))
-            vals.append((u[:, :, None] * cR).reshape(nr, 3 * K))
-        cc = np.concatenate(cols, axis=1)
-        vv = np.concatenate(vals, axis=1)
-        width = cc.shape[1]
-        return sp.csr_matrix((vv.ravel(), cc.ravel(), np.arange(nr + 1, dtype=np.int64) * width),
-                             shape=(nr, n_cols))
+            Rt = np.ascontiguousarray(self._blend(M)[:, :, :3].reshape(-1, 9).T)  # (9, M): R_j[d, e] at 3 d + e
+            ct = np.ascontiguousarray(c.T)
+            c0, c1, c2 = ct[0][row] * u, ct[1][row] * u, ct[2][row] * u  # (tot,) u_j c_d
+            uc = np.empty((tot, 3))  # u_j c^T R_j
+            for e in range(3):
+                uc[:, e] = c0 * Rt[e][ids] + c1 * Rt[3 + e][ids] + c2 * Rt[6 + e][ids]
+            at = np.arange(3 * tot) + np.repeat(indptr[:-1] + P - 3 * first, 3 * cnt)
+            data[at] = uc.ravel()
+            indices[at] = (lay.offsets["core"] + 3 * ids[:, None] + np.arange(3)).ravel()
+        return sp.csr_matrix((data, indices, indptr), shape=(nr, n_cols))
 
 
 def _chol_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -973,19 +1004,45 @@ def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return np.stack([1.0 - v - w, v, w], axis=1)
 
 
+@dataclass(frozen=True)
+class Supports:
+    """Per tessellation triangle, the control vertices its three corners depend on,
+    ragged (a triangle's entries are ``start[t] : start[t] + count[t]``).
+
+    Attributes:
+        start: (T,) int64 first entry of each triangle.
+        count: (T,) int64 its number of control vertices.
+        ids: (E,) int64 control-vertex id of each entry (unique within a triangle).
+        weights_t: (3, E) float64 ``W[corner, id]`` of the triangle's three corners.
+    """
+
+    start: np.ndarray
+    count: np.ndarray
+    ids: np.ndarray
+    weights_t: np.ndarray
+
+    @classmethod
+    def of(cls, W: sp.spmatrix, triangles: np.ndarray) -> "Supports":
+        cols, wts = triangle_supports(W, triangles)
+        live = np.any(wts != 0, axis=1)  # (T, K): the padding has weight 0 at every corner
+        count = live.sum(axis=1).astype(np.int64)
+        out = cls(np.cumsum(count) - count, count, cols[live].astype(np.int64),
+                  np.ascontiguousarray(np.transpose(wts, (0, 2, 1))[live].T))
+        for a in (out.start, out.count, out.ids, out.weights_t):
+            a.setflags(write=False)
+        return out
+
+
 @functools.lru_cache(maxsize=8)
-def _supports_cached(hand: str, level: int, surface: str = "loop") -> tuple[np.ndarray, np.ndarray]:
+def _supports_cached(hand: str, level: int, surface: str = "loop") -> Supports:
     from ahs.model.hand import load_hand
 
     tess = load_hand(hand, surface).tessellation(level)
-    cols, w = triangle_supports(tess.W, tess.triangles)
-    cols.setflags(write=False)
-    w.setflags(write=False)
-    return cols, w
+    return Supports.of(tess.W, tess.triangles)
 
 
-def _supports(hand: str, level: int, W: sp.spmatrix, triangles: np.ndarray, surface: str = "loop"):
+def _supports(hand: str, level: int, W: sp.spmatrix, triangles: np.ndarray, surface: str = "loop") -> Supports:
     try:
         return _supports_cached(hand, level, surface)
     except Exception:  # noqa: BLE001 - a model not from load_hand: compute directly
-        return triangle_supports(W, triangles)
+        return Supports.of(W, triangles)

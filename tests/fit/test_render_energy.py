@@ -183,14 +183,44 @@ def test_matrix_free_operator_equals_the_explicit_jacobian(problem, monkeypatch)
     J, Op = ex["J"], op["J"]
     assert Op.shape == J.shape and np.array_equal(ex["r"], op["r"])
     rng = np.random.default_rng(11)
+    # The explicit rows' pose and shape columns come from a single-precision product
+    # (RenderProblem._frame_jacobian), the operator's are double: they agree to float32's
+    # precision (an error in either formulation is of the order of the values).
     for _ in range(3):
         x = rng.normal(size=J.shape[1])
         y = rng.normal(size=J.shape[0])
-        assert np.allclose(Op.matvec(x), J @ x, rtol=1e-10, atol=1e-10 * np.abs(J @ x).max())
-        assert np.allclose(Op.rmatvec(y), J.T @ y, rtol=1e-10, atol=1e-10 * np.abs(J.T @ y).max())
+        assert np.allclose(Op.matvec(x), J @ x, rtol=1e-5, atol=1e-5 * np.abs(J @ x).max())
+        assert np.allclose(Op.rmatvec(y), J.T @ y, rtol=1e-5, atol=1e-5 * np.abs(J.T @ y).max())
     exact = np.asarray(J.multiply(J).sum(axis=0)).ravel()
     est = op["jtj_diag"]
     assert np.allclose(est, exact, rtol=1e-9, atol=1e-12 * exact.max())  # small frames: exact
+
+
+@pytest.mark.parametrize("active", [("theta",), ("theta", "kappa"), ("core",), ("core", "theta")])
+def test_explicit_jacobian_of_a_subset_of_unknowns_matches_differences(case, active):
+    """The explicit csr rows (ragged supports, one single-precision product for the pose
+    and shape columns) of a problem with only some unknown blocks, against central
+    differences of the render residuals; no stored zeros, no repeated column in a row."""
+    model, data, _, start = case
+    prob = RenderProblem(model, data, start, RenderEnergyConfig(level=2), active=active)
+    state = prob.initial_state(start)
+    A = prob.evaluate(state, False)["assignments"]
+    ev = prob.evaluate(state, "explicit", A)
+    J = ev["J"]
+    assert J.shape[1] == prob.layout.n and not np.any(J.data == 0)
+    assert all(len(set(J.indices[a:b])) == b - a for a, b in zip(J.indptr[:-1], J.indptr[1:]))
+    n_render = len(ev["r"]) - len(prob.prior.evaluate(state, False)["r"])
+    rng = np.random.default_rng(len(active))
+    v = rng.normal(size=prob.layout.n) * 1e-2
+    h = 3e-5
+    rp = prob.evaluate(prob.retract(state, h * v), False, A)["r"][:n_render]
+    rm = prob.evaluate(prob.retract(state, -h * v), False, A)["r"][:n_render]
+    fd = (rp - rm) / (2 * h)
+    Jv = (J @ v)[:n_render]
+    assert n_render > 500
+    # With the assignment held, the depth derivatives are double; the product's single
+    # precision leaves 1e-7 - 6e-7 of |J v| (measured), differences' own error less.
+    assert np.linalg.norm(Jv - fd) <= 1e-5 * np.linalg.norm(fd), active
 
 
 def test_max_data_angle_leaves_grazing_pixels_out_of_the_data_terms(case):
