@@ -159,6 +159,18 @@ class RenderEnergyConfig:
             the rays keep the triangles they hit and the intersection is recomputed
             exactly on the moved triangles (the depth is exact, only which triangle a
             ray hits is up to rebuild_px old).  0 rebuilds at every evaluation.
+            Measured on the training subjects (100-105, 15 frames, stride 2, from the
+            same correspondence fits), 0.25 / 0.5 / 1.0 px: reference simulator rest
+            model 0.657 / 0.656 / 0.663 mm, bone MAE 1.588 / 1.542 / 1.582 mm, posed
+            surfaces 1.258 / 1.251 / 1.266 mm, renders that rebuilt the BVH 60 / 47 /
+            29 %, frame-iteration 8.6 / 7.7 / 6.4 ms; template simulator (0.25 / 0.5)
+            rest 0.372 / 0.370 mm, bones 0.666 / 0.661 mm, posed 0.611 / 0.614 mm,
+            rebuilds 42 / 24 %, frame-iteration 7.4 / 6.2 ms.  Kept at 0.25 all the same:
+            on ``ahs bench fit``'s close hand (rendered at stride 3) 0.5 stopped the
+            refinement after 5 iterations (four rejections in a row: the kept BVH's
+            silhouette is up to 1.5 full-resolution pixels old, and the energy that
+            decides a step with it) and left bones 0.96 against 0.86 mm, posed surfaces
+            0.87 against 0.80 mm.
         min_cosine: floor of the incidence cosine that turns a depth difference into a
             distance along the observed normal (see the depth term).
         max_data_angle_deg: observed hand pixels whose surface normal (from the
@@ -275,8 +287,11 @@ def frame_targets(data: FitData, cfg: RenderEnergyConfig) -> list[FrameTarget]:
             w = cfg.points_equivalent / max(n_obs, 1)
         else:
             w = 1.0
-        out.append(FrameTarget(zs, hand, rays * zs[..., None], near, float(w),
-                               np.where(np.isnan(cos), 1.0, np.clip(cos, cfg.min_cosine, 1.0)), use))
+        # Contiguous, so that every evaluation's flat views (ravel, reshape) are views,
+        # not copies of the strided slices (0.4 ms a frame evaluation at stride 2).
+        c = np.ascontiguousarray
+        out.append(FrameTarget(c(zs), c(hand), c(rays * zs[..., None]), c(near), float(w),
+                               c(np.where(np.isnan(cos), 1.0, np.clip(cos, cfg.min_cosine, 1.0))), c(use)))
     return out
 
 

@@ -322,7 +322,8 @@ class DepthRenderer:
             # float32 and a hand-written cross product: 0.8 ms for 13896 faces
             # (np.cross in float64: 2.0 ms), paid at every rebuild.
             v = e.vertices.astype(np.float32)
-            p0, p1, p2 = v[e.faces[:, 0]], v[e.faces[:, 1]], v[e.faces[:, 2]]
+            p = v[e.faces]  # (F, 3, 3): one gather, the buffer itself
+            p0, p1, p2 = p[:, 0], p[:, 1], p[:, 2]
             e1, e2 = p1 - p0, p2 - p0
             n = np.empty_like(e1)
             n[:, 0] = e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1]
@@ -332,7 +333,6 @@ class DepthRenderer:
             nc = np.einsum("ij,ij->i", n, c)
             away = (nc > 0) & (nc * nc > BACK_FACE_COSINE ** 2 * np.einsum("ij,ij->i", n, n)
                                * np.einsum("ij,ij->i", c, c))
-            p = np.stack([p0, p1, p2], axis=1)
             p[away] = np.nan
             parts.append(p.ravel())
         return np.concatenate(parts) if parts else np.zeros(0, np.float32)
@@ -460,7 +460,8 @@ class DepthRenderer:
         grads = [dr.grad(p) for p in ps]
         t, bary, normal = dr.detach(t), dr.detach(bary), dr.detach(normal)
         dr.eval(t, bary, normal, ray, tri, *idx, *grads)
-        ok = np.isfinite(t.numpy()) & (t.numpy() > 0)
+        tn = t.numpy()
+        ok = np.isfinite(tn) & (tn > 0)
         def v3(a):
             return _as_n3(np.asarray(a.numpy(), dtype=np.float64))[ok]
         g = np.stack([v3(x) for x in grads], axis=1)  # (n, 3 vertices, 3 coords)
@@ -469,7 +470,7 @@ class DepthRenderer:
             ray_np = index[ray_np]
         return VertexJacobian(
             ray=ray_np,
-            depth=np.asarray(t.numpy(), dtype=np.float64)[ok],
+            depth=np.asarray(tn, dtype=np.float64)[ok],
             triangle=np.asarray(tri.numpy(), dtype=np.int64)[ok],
             vertex_ids=np.stack([np.asarray(i.numpy(), dtype=np.int64)[ok] for i in idx], axis=1),
             bary=v3(bary), normal=v3(normal), d_vertices=g, n_rays=n_rays)
