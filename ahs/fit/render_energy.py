@@ -74,7 +74,13 @@ surface sample is ``q_t = sum_b M_b A_tb`` with ``A_tb = sum_j W_tj w_jb [v_j; 1
 (T, B, 4), computed once per rest mesh.  A residual row with derivatives ``g_k`` with
 respect to its triangle's vertices ``q_{t_k}`` then has
 ``d r / d theta = sum_b <sum_k g_k (x) A_{t_k b}, d M_b / d theta>``: one gather and
-one small GEMM per frame instead of the (T, 3, n_pose) tessellation Jacobian.
+one small GEMM per frame instead of the (T, 3, n_pose) tessellation Jacobian.  A row
+holds its own triangle's support (:class:`Supports`, ragged: 13 control vertices on
+average at level 3, the widest 24), the GEMM runs in single precision (the depth
+derivatives from Dr.Jit are single precision already), and the exact zeros of the pose
+and shape columns (joints that are not ancestors of the row's bones: half the entries)
+are dropped before ``J^T J``, which that halves.  Profile at stride 2 (1991 rows, one
+frame): 6.2 ms with padded supports, three double GEMMs and the zeros kept; 2.8 ms now.
 """
 
 from __future__ import annotations
@@ -98,7 +104,7 @@ from ahs.model import nearest
 from ahs.imaging.camera import Intrinsics, project, ray_directions
 
 __all__ = ["RenderEnergyConfig", "FrameTarget", "frame_targets", "hand_pixels", "observed_hand", "RenderProblem", "RENDER_TERMS",
-           "padded_rows", "triangle_supports"]
+           "padded_rows", "triangle_supports", "Supports"]
 
 #: The render-and-compare data terms, in row order (priors follow, as in :data:`ahs.fit.energy.TERMS`).
 RENDER_TERMS = ("depth", "points", "silhouette")

@@ -45,6 +45,26 @@ def test_padded_rows_reproduce_the_matrix(rng):
     assert np.allclose(np.sum(v * x[c], axis=1), A @ x, atol=1e-14)
 
 
+def test_ragged_supports_reproduce_every_triangle_corner(rng):
+    """Supports.of: each triangle's entries (unique control vertices, the corners'
+    weights) give its three tessellation vertices ``W X`` exactly, for any X."""
+    from ahs.fit.render_energy import Supports
+
+    tess = load_hand("left").tessellation(2)
+    sup = Supports.of(tess.W, tess.triangles)
+    X = rng.normal(size=(tess.W.shape[1], 3))
+    Q = np.asarray(tess.W @ X)
+    T = len(tess.triangles)
+    assert sup.count.min() >= 3 and sup.start[-1] + sup.count[-1] == len(sup.ids)
+    t = rng.integers(0, T, 200)
+    for ti in t:
+        a, b = sup.start[ti], sup.start[ti] + sup.count[ti]
+        ids = sup.ids[a:b]
+        assert len(set(ids)) == len(ids)
+        corners = sup.weights_t[:, a:b] @ X[ids]  # (3, 3): the triangle's corners
+        assert np.allclose(corners, Q[tess.triangles[ti]], atol=1e-12)
+
+
 def test_per_ray_vertex_derivatives_match_the_analytic_form_and_differences(case):
     """Dr.Jit AD of each ray's depth w.r.t. its triangle's vertices: b_k n / (n . d),
     and central differences of the re-rendered depth away from silhouettes."""
