@@ -408,7 +408,7 @@ def _bsr_gram(B: sp.bsr_matrix, n: int) -> sp.csr_matrix:
     ``eliminate_zeros`` that every Gram matrix gets removes (so no copy of S is made):
     the same entries in the same order.
     """
-    S = (B.T @ B).tocsr()
+    S = _gram_product(B)
     if S.shape[0] != n:
         end = S.indptr[n]
         idx, data = S.indices[:end], S.data[:end]
@@ -418,6 +418,55 @@ def _bsr_gram(B: sp.bsr_matrix, n: int) -> sp.csr_matrix:
         S = sp.csr_matrix((data, idx, S.indptr[:n + 1]), shape=(n, n))
     S.eliminate_zeros()
     return S
+
+
+#: Block rows below which a Gram product is not split between threads (a thread's start
+#: and the final sum cost more than half of a small product).
+PARALLEL_GRAM_MIN_BLOCK_ROWS = 2000
+
+
+_CONTROLLER: Any = None
+
+
+def product_threads() -> int:
+    """Threads a Gram product may use: the BLAS thread limit in force (so that
+    ``threadpoolctl.threadpool_limits(1)``, as each task of ``ahs run`` sets, keeps it
+    on one core), at most 2 halves.  (One controller for the process, its libraries'
+    thread counts read live: ``threadpool_info()`` costs 2 ms a call.)"""
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()
+    n = [int(c.num_threads) for c in _CONTROLLER.lib_controllers if c.user_api == "blas"]
+    return max(1, min(2, min(n) if n else 1))
+
+
+def _gram_product(B: sp.bsr_matrix) -> sp.csr_matrix:
+    """``B^T B`` (csr) of a BSR matrix, its block rows split in two halves whose products
+    run in two threads where :func:`product_threads` allows: SciPy's sparsetools release
+    the GIL (scipy PR 3477), so the halves run on two cores.  The sum of the halves
+    equals the whole product up to the order of floating-point sums."""
+    nb = B.indptr.size - 1
+    if nb < PARALLEL_GRAM_MIN_BLOCK_ROWS or product_threads() < 2:
+        return (B.T @ B).tocsr()
+    from concurrent.futures import ThreadPoolExecutor
+
+    r, _ = B.blocksize
+    mid = nb // 2
+    halves = []
+    for a, b in ((0, mid), (mid, nb)):
+        lo, hi = B.indptr[a], B.indptr[b]
+        halves.append(sp.bsr_matrix((B.data[lo:hi], B.indices[lo:hi], B.indptr[a:b + 1] - lo),
+                                    shape=((b - a) * r, B.shape[1])))
+    def half_gram(P: sp.bsr_matrix) -> sp.csr_matrix:
+        G = (P.T @ P).tocsr()
+        G.eliminate_zeros()  # the zeros inside blocks, before the sum copies them
+        return G
+
+    with ThreadPoolExecutor(2) as ex:
+        parts = list(ex.map(half_gram, halves))
+    return (parts[0] + parts[1]).tocsr()
 
 
 def _crop(G: sp.spmatrix, n: int) -> sp.csr_matrix:

@@ -396,3 +396,29 @@ def test_both_fitters_problems_are_least_squares_problems(hand, rng):
     from ahs.fit.render_energy import RenderProblem
 
     assert issubclass(RenderProblem, lm.LeastSquaresProblem)
+
+
+def test_a_large_gram_matrix_split_between_two_threads_is_the_product(rng, monkeypatch):
+    """Above PARALLEL_GRAM_MIN_BLOCK_ROWS block rows the product runs on two halves in
+    two threads (where the BLAS limit allows two): the same matrix up to rounding, no
+    stored zeros; under threadpool_limits(1), as ahs run's tasks set, one thread."""
+    from threadpoolctl import threadpool_limits
+
+    monkeypatch.setattr(lm, "PARALLEL_GRAM_MIN_BLOCK_ROWS", 10)
+    R, n = 301, 40  # 101 block rows of 3, the last one padded
+    J = sp.random(R, n, density=0.1, random_state=np.random.default_rng(rng.integers(1 << 30)), format="csr")
+    calls = []
+    real = lm._gram_product
+
+    def spy(B):
+        calls.append(lm.product_threads())
+        return real(B)
+
+    monkeypatch.setattr(lm, "_gram_product", spy)
+    monkeypatch.setattr(lm, "product_threads", lambda: 2)
+    S2 = lm.gram(J)
+    np.testing.assert_allclose(S2.toarray(), (J.T @ J).toarray(), rtol=1e-12, atol=1e-12)
+    assert not np.any(S2.data == 0.0) and calls == [2]
+    monkeypatch.undo()
+    with threadpool_limits(limits=1, user_api="blas"):
+        assert lm.product_threads() == 1
