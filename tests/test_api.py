@@ -46,6 +46,9 @@ def seq(tmp_path_factory):
     return ahs.simulate_sequence(root / "seq", subject_seed=3, frames=2, density=2)
 
 
+# QUICK's few iterations do not explain the data (the poor-fit warning says so, rightly);
+# what is tested is that both paths give the same fit.
+@pytest.mark.filterwarnings("ignore:.*the fitted hand is .* from the hand points:UserWarning")
 def test_fit_from_arrays_is_the_fit_from_the_folder(seq, tmp_path):
     a = ahs.fit_sequence(seq, tmp_path / "fit", method="correspondence", overrides=QUICK)
     s = ahs.read_sequence(seq)
