@@ -459,6 +459,7 @@ def _gram_product(B: sp.bsr_matrix) -> sp.csr_matrix:
         lo, hi = B.indptr[a], B.indptr[b]
         halves.append(sp.bsr_matrix((B.data[lo:hi], B.indices[lo:hi], B.indptr[a:b + 1] - lo),
                                     shape=((b - a) * r, B.shape[1])))
+
     def half_gram(P: sp.bsr_matrix) -> sp.csr_matrix:
         G = (P.T @ P).tocsr()
         G.eliminate_zeros()  # the zeros inside blocks, before the sum copies them
