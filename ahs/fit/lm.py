@@ -420,8 +420,9 @@ def _bsr_gram(B: sp.bsr_matrix, n: int) -> sp.csr_matrix:
     return S
 
 
-#: Block rows below which a Gram product is not split between threads (a thread's start
-#: and the final sum cost more than half of a small product).
+#: Block rows below which a Gram product stays on one thread (small products are not
+#: worth a thread; 20000 left the bench fit's shape-stage point rows, 7500 block rows of
+#: 6 x 3, on one thread and its solve at 9.5 s, 2000 splits them: 7.9 s).
 PARALLEL_GRAM_MIN_BLOCK_ROWS = 2000
 
 

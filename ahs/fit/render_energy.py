@@ -584,7 +584,6 @@ class RenderProblem:
         self.W = sp.csr_matrix(self.tess.W)
         self.sup = _supports(model.handedness, cfg.level, self.W, self.tess.triangles,
                              getattr(model, "surface_kind", "loop"))
-        self.Wb = np.asarray(self.W @ np.asarray(model.template.weights, dtype=np.float64))  # (T, B)
         self.vert_tris = nearest.vertex_triangles(self.tess.triangles, self.W.shape[0])
         st = state_from_params(init, np.zeros(0, np.int64), np.zeros((0, 2)), True, model)
         self.rest_delta = st.inst - st.core[None]  # (F, M, 3), held fixed
@@ -860,12 +859,9 @@ class RenderProblem:
         if mode == "explicit":
             blocks.append(pe["J"])
             J = sp.vstack(blocks, format="csr")
-            # A row's support lists a control vertex once per patch it reaches: summed
-            # here, J^T J costs a third less (15 frames: 0.73 s against 1.09 s).
-            J.sum_duplicates()
-            # Half of what remains are exact zeros: the pose and shape columns of the
-            # joints that are not ancestors of the row's bones (a fixed-width row holds
-            # all 85 of them) and the supports' padding.  Dropped, J^T J costs half
+            # No row repeats a column (ragged supports), but half the entries are exact
+            # zeros: the pose and shape columns of the joints that are not ancestors of
+            # the row's bones (a row holds all 85 of them).  Dropped, J^T J costs half
             # (bench fit's 15 frames, stride 3: 300 -> 160 ms per Gram matrix; stride 2:
             # 589 -> 298 ms; the same matrix to the last bit) for 3-5 ms here.
             J.eliminate_zeros()
@@ -959,8 +955,8 @@ class RenderProblem:
         # rows cost a quarter of those over (tot, 3) columns here.)
         wt, bt = sup.weights_t, np.ascontiguousarray(bary.T)  # W[t_k, j] of the three corners; b_k
         u = bt[0][row] * wt[0][pos] + bt[1][row] * wt[1][pos] + bt[2][row] * wt[2][pos]  # (tot,) sum_k b_k W[t_k, j]
-        blocks_v, blocks_c, widths = [], [], []
         pk = [(name, dM) for name, dM in (("theta", dMt), ("kappa", dMk)) if name in lay.offsets]
+        P = sum(d.shape[1] for _, d in pk)  # pose and shape columns of every row
         if pk:
             Vh = np.concatenate([Vf, np.ones((len(Vf), 1))], axis=1)
             wv = (self.weights[:, :, None] * Vh[:, None, :]).reshape(len(Vf), -1)  # (M, B*4)
@@ -973,12 +969,9 @@ class RenderProblem:
             dM = np.concatenate([d for _, d in pk], axis=1)  # (B, P, 3, 4)
             Dm = dM.transpose(2, 0, 3, 1).reshape(3 * self.B * 4, -1).astype(np.float32)  # ((i, b, j), p)
             ca = (c.astype(np.float32)[:, :, None] * a.astype(np.float32)[:, None, :]).reshape(nr, -1)
-            blocks_v.append(ca @ Dm)  # (n, P)
-            cols_pk = [lay.offsets[name] + (f * d.shape[1] if name == "theta" else 0) + np.arange(d.shape[1])
-                       for name, d in pk]
-            blocks_c.append(np.concatenate(cols_pk))
-            widths.append(Dm.shape[1])
-        P = sum(widths)
+            J_pk = ca @ Dm  # (n, P)
+            cols_pk = np.concatenate([lay.offsets[name] + (f * d.shape[1] if name == "theta" else 0)
+                                      + np.arange(d.shape[1]) for name, d in pk])
         per_row = np.full(nr, P, dtype=np.int64) + (3 * cnt if "core" in lay.offsets else 0)
         indptr = np.concatenate([[0], np.cumsum(per_row)])
         nnz = int(indptr[-1])
@@ -988,8 +981,8 @@ class RenderProblem:
         indices = np.empty(nnz, dtype=idx_t)
         if P:
             at = (indptr[:-1, None] + np.arange(P)).ravel()
-            data[at] = blocks_v[0].ravel()
-            indices[at] = np.tile(blocks_c[0], nr)
+            data[at] = J_pk.ravel()
+            indices[at] = np.tile(cols_pk, nr)
         if "core" in lay.offsets:
             Rt = np.ascontiguousarray(self._blend(M)[:, :, :3].reshape(-1, 9).T)  # (9, M): R_j[d, e] at 3 d + e
             ct = np.ascontiguousarray(c.T)
