@@ -122,6 +122,13 @@ def _build_parser() -> argparse.ArgumentParser:
                         "initialisation (with --method both: refine a correspondence fit)")
     f.add_argument("--force", action="store_true", help=FORCE_HELP)
 
+    ev = sub.add_parser("evaluate", parents=[common],
+                        help="score a fit against its sequence's ground truth again, with this version's metrics "
+                             "(updates FIT/result.json metrics.gt)")
+    ev.add_argument("fits", nargs="+", type=Path, metavar="FIT", help="fit folders written by ahs fit")
+    ev.add_argument("--seq", type=Path, default=None,
+                    help="the sequence (default: the one each fit's result.json records)")
+
     r = sub.add_parser("run", parents=[common], help="run (or resume) an experiment config")
     r.add_argument("config", type=Path, help="an experiments/*.toml file")
     r.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -333,6 +340,32 @@ def _fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from ahs.fit.run import evaluate_fit
+
+    if args.seq is not None and len(args.fits) > 1:
+        raise InputError("--seq names one sequence: give one fit with it", args.seq)
+    failed = 0
+    for fit in args.fits:
+        try:
+            gt = evaluate_fit(fit, args.seq, quiet=args.quiet)
+        except InputError as exc:  # one line per fit that cannot be scored; the others still are
+            if len(args.fits) == 1:
+                raise
+            print(f"ahs: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        share = gt.get("proportions_recovered")
+        print(f"ahs: scored {fit}: rest model "
+              + (f"{gt['rest_mean_mm']:.2f} mm" if gt.get("rest_mean_mm") is not None else "n/a")
+              + (f" (best-scaled template {gt['scaled_template_rest_mean_mm']:.2f} mm)"
+                 if gt.get("scaled_template_rest_mean_mm") is not None else "")
+              + (f", bone lengths {gt['bone_length_mae_mm']:.2f} mm (signed {gt['bone_length_signed_mm']:+.2f} mm)"
+                 if gt.get("bone_length_mae_mm") is not None else "")
+              + (f", proportions recovered {share:.2f}" if share is not None else ""))
+    return 2 if failed else 0
+
+
 def _run(args: argparse.Namespace) -> int:
     from ahs.api import run_and_report
 
@@ -510,6 +543,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         ("simulate", None): _simulate,
         ("segment", None): _segment,
         ("fit", None): _fit,
+        ("evaluate", None): _evaluate,
         ("run", None): _run,
         ("report", None): _report,
         ("demo", None): _demo,

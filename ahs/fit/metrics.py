@@ -314,6 +314,43 @@ def bone_errors(fitted_mm: npt.ArrayLike, true_mm: npt.ArrayLike, names: Seq[str
             "per_bone_mm": {n: float(e) for n, e in zip(names, err)}, "digits_mm": digits}
 
 
+def proportions_recovered(fitted_mm: npt.ArrayLike, true_mm: npt.ArrayLike,
+                          template_mm: npt.ArrayLike) -> dict[str, float] | None:
+    """How much of the hand's own proportions the fitted skeleton recovers.
+
+    A hand departs from the template's proportions by ``d = L - c L0`` (per bone, mm),
+    ``c = <L, L0> / <L0, L0>`` the single scale that brings the template's bone lengths
+    ``L0`` closest to the true ``L`` (least squares); the fit's departure is
+    ``d_hat = L_hat - c L0``.  The recovered share is the regression slope of ``d_hat``
+    on ``d`` through the origin, ``<d_hat, d> / <d, d>``: 1 when the fit has the hand's
+    proportions, 0 when it has the template's (the best-scaled template's share is 0
+    by definition), and the fit's own global-scale error drops out (``<L0, d> = 0``).
+    Why: a bone-length error mixes the subject's departure from the template with
+    how much of it the fit gives back; over subjects drawn with wide proportions a fit
+    that keeps the template's proportions has a bone-length error that only measures
+    the draw, and its mean signed error per digit is the draws' mean.
+
+    Args:
+        fitted_mm, true_mm, template_mm: (B,) bone lengths, mm, in the same order.
+    Returns:
+        {"share": slope, "correlation": ``<d_hat, d> / (|d_hat| |d|)`` (uncentred, as the
+        slope is: 1 when ``d_hat`` is a positive multiple of ``d``),
+        "departure_rms_mm": rms of ``d``, "scale": ``c``}, or None where the hand has
+        the template's proportions (``d`` = 0) or a length is not finite.
+    """
+    Lh, L, L0 = (np.asarray(a, dtype=np.float64) for a in (fitted_mm, true_mm, template_mm))
+    if not (Lh.shape == L.shape == L0.shape) or not np.all(np.isfinite(np.concatenate([Lh, L, L0]))):
+        return None
+    c = float(L @ L0 / (L0 @ L0))
+    d, dh = L - c * L0, Lh - c * L0
+    dd = float(d @ d)
+    if dd <= 1e-12 * float(L @ L):
+        return None
+    nh = float(np.linalg.norm(dh))
+    r = float(dh @ d) / (nh * math.sqrt(dd)) if nh > 0 else 0.0
+    return {"share": float(dh @ d) / dd, "correlation": r, "departure_rms_mm": math.sqrt(dd / len(d)), "scale": c}
+
+
 def bone_lengths_mm(heads: npt.ArrayLike, tails: npt.ArrayLike) -> np.ndarray:
     """(B,) bone lengths head -> tail in mm from (B, 3) joint positions in metres."""
     return np.linalg.norm(np.asarray(tails, float) - np.asarray(heads, float), axis=1) * 1e3
@@ -364,7 +401,7 @@ _PART_KEYS = {
     "posed surface": ("surface_mean_mm", "fit_to_true_mean_mm", "fit_to_true_p95_mm", "true_to_fit_mean_mm",
                       "true_to_fit_p95_mm"),
     "bone-length": ("bone_length_mae_mm", "bone_length_signed_mm", "template_bone_length_mae_mm",
-                    "scaled_template_bone_length_mae_mm"),
+                    "scaled_template_bone_length_mae_mm", "proportions_recovered"),
     "rest-pose surface": ("rest_mean_mm", "rest_p95_mm", "template_rest_mean_mm", "scaled_template_rest_mean_mm",
                           "scaled_template_scale", "beats_template", "beats_scaled_template"),
 }
@@ -466,7 +503,9 @@ def gt_metrics(
         JSON-serialisable dict: flat summary numbers first (``surface_mean_mm``
         (symmetric), ``fit_to_true_mean_mm``, ``fit_to_true_p95_mm``,
         ``true_to_fit_mean_mm``, ``true_to_fit_p95_mm``; ``bone_length_mae_mm``,
-        ``bone_length_signed_mm``; ``rest_mean_mm`` (symmetric), ``rest_p95_mm``;
+        ``bone_length_signed_mm``, ``proportions_recovered`` (with ``template``: the
+        share of the hand's departure from the template's proportions that the fitted
+        bones recover, :func:`proportions_recovered`); ``rest_mean_mm`` (symmetric), ``rest_p95_mm``;
         with ``template`` also ``template_rest_mean_mm``,
         ``scaled_template_rest_mean_mm``, ``scaled_template_scale``,
         ``template_bone_length_mae_mm``, ``scaled_template_bone_length_mae_mm``, and
@@ -556,6 +595,9 @@ def gt_metrics(
                 if "scaled_template" in baselines:
                     baselines["scaled_template"]["bones"] = bone_errors(
                         baselines["scaled_template"]["scale"] * np.asarray(template.lengths_mm), true_len, names)
+                prop = proportions_recovered(fit_len, true_len, template.lengths_mm)
+                if prop is not None:
+                    out["bones"]["proportions"] = prop
     if baselines:
         out["baselines"] = baselines
     # Flat summary first (for one-line reports and study tables), then the details.
@@ -571,6 +613,7 @@ def gt_metrics(
         b = out.get("bones")
         flat["bone_length_mae_mm"] = b["mean_abs_mm"] if b else None
         flat["bone_length_signed_mm"] = b["mean_signed_mm"] if b else None
+        flat["proportions_recovered"] = b["proportions"]["share"] if b and "proportions" in b else None
         if template is not None:
             for name in ("template", "scaled_template"):
                 bb = baselines.get(name, {}).get("bones")

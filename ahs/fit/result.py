@@ -438,18 +438,24 @@ def sequence_path(fit_dir: str | Path, recorded: Any) -> Path | None:
     one (results of earlier versions: relative to the working directory of the fit) is
     taken relative to the current directory if it is a folder there, else against the
     fit folder and each folder above it (the fit's working directory usually held
-    the fit), the first that is a folder; failing all, as recorded (the caller reports
-    it missing).
+    the fit), the first that is a folder; an absolute path that is no longer a folder
+    (a study moved or copied elsewhere) is looked for the same way by its last two
+    parts (``sequences/<name>``); failing all, as recorded (the caller reports it
+    missing).
     """
     if not isinstance(recorded, str) or not recorded:
         return None
     rec = Path(recorded)
-    if rec.is_absolute() or rec.is_dir():
+    if rec.is_dir():
         return rec
     here = Path(fit_dir).resolve()
-    for base in (here, *here.parents):
-        if (base / rec).is_dir():
-            return base / rec
+    # An absolute path that is gone (a study folder moved or copied): its last two
+    # parts (``sequences/<name>`` in a study) against the fit folder's parents.
+    tail = rec if not rec.is_absolute() else Path(*rec.parts[-2:]) if len(rec.parts) > 2 else None
+    if tail is not None:
+        for base in (here, *here.parents):
+            if (base / tail).is_dir():
+                return base / tail
     return rec
 
 

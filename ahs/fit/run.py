@@ -246,6 +246,60 @@ def run_fit(
     return metrics
 
 
+def evaluate_fit(fit_dir: str | Path, seq_path: str | Path | None = None, quiet: bool = False) -> dict[str, Any]:
+    """Score a written fit against its sequence's ground truth again, with this
+    version's metrics, and store them in its ``result.json`` (``metrics.gt``); returns
+    them.
+
+    Why: the measures of what a personalisation gives the user grow (a new baseline, a
+    new share), and a study's fits should not be refitted to be scored by them.  Only
+    the evaluation is redone: the parameters, energies and the other metrics stay as
+    the fit wrote them.  For a ``both`` fit the final (render) stage is rescored; the
+    correspondence stage's record keeps the metrics it was written with (its
+    parameters are not kept; its own ``correspondence`` fit folder has them).
+
+    Args:
+        fit_dir: a fit folder written by ``ahs fit``.
+        seq_path: the sequence (default: the one ``result.json`` records).
+    Raises:
+        InputError: not a fit folder, the sequence missing or without ``gt/``, or its
+            frames not the fit's.
+    """
+    from ahs.fit.data import prepare_data
+    from ahs.fit.result import read_fit, update_result
+    from ahs.io.sequence import read_sequence
+    from ahs.model.hand import load_hand
+
+    fit = read_fit(fit_dir)
+    src = Path(seq_path) if seq_path is not None else fit.sequence
+    if src is None:
+        raise InputError("result.json records no sequence; name it with --seq", Path(fit_dir) / "result.json")
+    if not src.is_dir():
+        raise InputError("no such sequence folder (name it with --seq)", src)
+    if not (src / "gt").is_dir():
+        raise InputError("no ground truth (gt/) in this sequence", src)
+    seq = read_sequence(src)
+    missing = [s for s in fit.stems if s not in seq.stems]
+    if missing:
+        raise InputError(f"the fit's frames {missing[:3]} are not in this sequence", src)
+    d = fit.config.get("data", {}) if isinstance(fit.config.get("data"), dict) else {}
+    defaults = FitConfig().data
+    data = prepare_data(seq, n_points=d.get("n_points", defaults.n_points), seed=d.get("seed", defaults.seed),
+                        frames=d.get("frames", defaults.frames),
+                        max_normal_angle_deg=d.get("max_normal_angle_deg", defaults.max_normal_angle_deg))
+    if tuple(data.stems) != tuple(fit.stems):
+        raise InputError(f"the sequence gives frames {list(data.stems)[:3]}..., the fit has "
+                         f"{list(fit.stems)[:3]}...", src)
+    model = load_hand(fit.handedness, fit.config.get("model", {}).get("surface", "loop"))
+    progress.say(f"ahs evaluate: scoring {fit_dir} against {src / 'gt'}", quiet)
+    changes, reasons = _evaluate(model, data, seq.path, fit.params, {}, staged="stages" in fit.metrics
+                                 and "render" in (fit.metrics.get("stages") or {}))
+    if not changes:
+        raise InputError("no ground truth (gt/) in this sequence", src)
+    update_result(fit_dir, changes, reasons)
+    return changes[("metrics", "gt")] or {}
+
+
 #: A frame is reported as poorly fitted (:func:`poor_fit_warnings`) when its E_d2m is
 #: above both this (mm) and :data:`POOR_FIT_RATIO` times the median of the other
 #: frames'.  Over the 3036 frames of the studies' fits (outputs of fit_comparison,

@@ -281,7 +281,8 @@ def fit_section(parent: Report | Section, fit_dir: Path, title: str | None = Non
                    ("scaled_template_rest_mean_mm", "baseline: best-scaled template's rest error (mm)"),
                    ("bone_length_mae_mm", "bone-length error, mean abs. (mm)"),
                    ("bone_length_signed_mm", "bone-length error, mean signed (mm)"),
-                   ("scaled_template_bone_length_mae_mm", "baseline: best-scaled template's bone-length error (mm)")):
+                   ("scaled_template_bone_length_mae_mm", "baseline: best-scaled template's bone-length error (mm)"),
+                   ("proportions_recovered", "share of the hand's bone proportions recovered (1 all, 0 none)")):
         if gt.get(k) is not None:
             rows.append([lab, gt[k]])
     rows.append(["fit time (s)", doc.get("timings", {}).get("fit_s")])

@@ -51,6 +51,8 @@ MEASURES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "bone_length_signed_mm": ("bone-length error, mean signed", "mm", ("metrics", "gt", "bone_length_signed_mm")),
     "scaled_template_bone_length_mae_mm": ("best-scaled template's bone-length error (baseline)", "mm",
                                            ("metrics", "gt", "scaled_template_bone_length_mae_mm")),
+    "proportions_recovered": ("share of the hand's bone proportions recovered (1 all; 0 the best-scaled template)",
+                              "share", ("metrics", "gt", "proportions_recovered")),
     "fit_s": ("fit time", "s", ("timings", "fit_s")),
 }
 

@@ -328,3 +328,43 @@ def test_the_template_baselines_are_scored_once_per_true_surface(tmp_path, monke
     seq2 = _gt_folder(tmp_path / "other", {}, (V * 0.97, F), 0.97 * tmpl.lengths_mm, names)
     M.gt_metrics([], None, seq2, [], **kw)
     assert calls[-2:] == [False, True]
+
+
+def test_proportions_recovered_known_shares():
+    rng = np.random.default_rng(11)
+    L0 = rng.uniform(15.0, 80.0, 20)
+    d = rng.normal(0.0, 2.0, 20)
+    d -= (d @ L0) / (L0 @ L0) * L0  # a departure from the template's proportions, <d, L0> = 0
+    L = 1.07 * L0 + d
+    full = M.proportions_recovered(L, L, L0)
+    assert full["share"] == pytest.approx(1.0, abs=1e-12) and full["correlation"] == pytest.approx(1.0)
+    assert full["scale"] == pytest.approx(1.07, abs=1e-12)
+    assert full["departure_rms_mm"] == pytest.approx(float(np.sqrt(np.mean(d ** 2))), rel=1e-9)
+    # The best-scaled template recovers none of it, and a wrong global scale drops out.
+    assert M.proportions_recovered(1.07 * L0, L, L0)["share"] == pytest.approx(0.0, abs=1e-12)
+    assert M.proportions_recovered(0.9 * L0 + 0.3 * d, L, L0)["share"] == pytest.approx(0.3, abs=1e-12)
+    assert M.proportions_recovered(1.07 * L0 - d, L, L0)["share"] == pytest.approx(-1.0, abs=1e-12)
+    # A hand with the template's proportions has nothing to recover; bad lengths give None.
+    assert M.proportions_recovered(L, 1.07 * L0, L0) is None
+    assert M.proportions_recovered(np.r_[L[:-1], np.nan], L, L0) is None
+
+
+def test_gt_metrics_report_the_recovered_proportions(tmp_path):
+    from ahs.fit.result import template_rest_model
+    from ahs.model import kinematics as kin
+    from ahs.model.hand import load_hand
+
+    model = load_hand("left")
+    tmpl = template_rest_model(model, level=2)
+    kappa = kin.identity_shape(model.n_bones)
+    kappa[1:-1] = 1.0 + 0.1 * np.sin(np.arange(model.n_bones))
+    heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kappa)
+    true = M.bone_lengths_mm(heads.points, tails.points)
+    _, _, names, seq = _template_case(tmp_path, tmpl.surface, true)
+    out = M.gt_metrics([], (heads.points, tails.points), seq, [], bone_names=names, template=tmpl)
+    assert out["proportions_recovered"] == pytest.approx(1.0, abs=1e-9)
+    # The template's own bones (what the best-scaled template gives) recover nothing.
+    h0, t0 = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kin.identity_shape(model.n_bones))
+    out0 = M.gt_metrics([], (h0.points, t0.points), seq, [], bone_names=names, template=tmpl)
+    assert out0["proportions_recovered"] == pytest.approx(0.0, abs=1e-9)
+    assert out0["bones"]["proportions"]["correlation"] == pytest.approx(0.0, abs=1e-9)
