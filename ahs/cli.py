@@ -100,6 +100,9 @@ def _build_parser() -> argparse.ArgumentParser:
     s.add_argument("--distance", type=float, default=None,
                    help="z of the hand's centre in metres (reference simulator only; default: 0.3 m beyond the "
                         "sensor's near limit)")
+    s.add_argument("--subject-factor", dest="subject_factors", action="append", default=[], metavar="FACTOR=VALUE",
+                   help="set a factor of the subject instead of drawing it (reference simulator only; repeatable): "
+                        "global_scale, palm_width, bone_scale[.BONE], finger_thickness[.FINGER], e.g. palm_width=1.15")
     s.add_argument("--image-scale", type=float, default=None,
                    help="image size factor of the sensor preset, e.g. 0.5 for QVGA (reference simulator only; default 1)")
     s.add_argument("--force", action="store_true", help=FORCE_HELP)
@@ -258,6 +261,17 @@ def _model_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _factor_pair(text: str) -> tuple[str, float]:
+    """``FACTOR=VALUE`` of ``--subject-factor`` (checked further by the simulator)."""
+    key, eq, value = text.partition("=")
+    try:
+        if not eq or not key.strip():
+            raise ValueError
+        return key.strip(), float(value)
+    except ValueError:
+        raise InputError(f"--subject-factor: expected FACTOR=NUMBER, got {text!r}") from None
+
+
 def _simulate(args: argparse.Namespace) -> int:
     if args.simulator == "reference":
         from ahs.sensor.reference_sim import ReferenceSpec, simulate_reference_sequence
@@ -270,6 +284,7 @@ def _simulate(args: argparse.Namespace) -> int:
             sensor=args.sensor, hand=args.hand, noise=args.noise, background=args.background,
             distance=args.distance, frame_step=args.frame_step, forearm=not args.no_forearm,
             image_scale=1.0 if args.image_scale is None else args.image_scale,
+            subject_factors=tuple(_factor_pair(f) for f in args.subject_factors),
         )
         p = simulate_reference_sequence(args.out, spec, force=args.force)
         print(f"ahs: wrote {args.out} ({args.frames} frames, {p['sensor']} {p['image_size'][0]}x"
@@ -278,7 +293,8 @@ def _simulate(args: argparse.Namespace) -> int:
         return 0
     from ahs.sensor.simulate import SimulationSpec, simulate_sequence
 
-    for opt, val in (("--image-scale", args.image_scale), ("--distance", args.distance)):
+    for opt, val in (("--image-scale", args.image_scale), ("--distance", args.distance),
+                     ("--subject-factor", args.subject_factors or None)):
         if val is not None:
             raise InputError(f"{opt} applies to --simulator reference only")
     spec = SimulationSpec(

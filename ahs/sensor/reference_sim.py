@@ -31,6 +31,9 @@ of the rest mesh, ``A_b(x) = h'_b + g M_b (x - h_b)`` with
 ``h'_b = A_parent(h_b)`` (the forearm root: ``A(x) = g x`` about the wrist joint), and
 a vertex moves by the blend ``sum_b w_b A_b(x)`` of its skinning weights.  Every bone
 keeps its direction and becomes exactly ``g s_b`` times as long; joints stay connected.
+Any of these factors can be set instead of drawn (``ReferenceSpec.subject_factors``,
+``ahs simulate --subject-factor``, a study's ``simulate.reference_subject``): a
+controlled study varies one of them with the others at the template's proportions.
 
 Motion (``motion_seed``)
 ------------------------
@@ -96,6 +99,7 @@ import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -291,6 +295,68 @@ def sample_reference_subject(hand: ReferenceHand, seed: int) -> ReferenceSubject
     s[hand.bone(FOREARM_BONE)] = 1.0  # not a hand bone; only its thickness follows g
     w = rng.uniform(1 - sp["palm_width"], 1 + sp["palm_width"])
     t = rng.uniform(1 - sp["finger_thickness"], 1 + sp["finger_thickness"], size=5)
+    return ReferenceSubject(float(g), s, float(w), t)
+
+
+#: The factors :func:`fixed_subject` can set, besides the per-bone and per-finger forms
+#: ``bone_scale.<anatomical bone>`` and ``finger_thickness.<finger>``.
+SUBJECT_FACTORS = ("global_scale", "bone_scale", "palm_width", "finger_thickness")
+#: The range a fixed factor may take (the draws' is 0.85-1.15).
+FACTOR_RANGE = (0.5, 1.5)
+
+
+def _factor_error(key: str, value: Any, hand_bones: Sequence[str]) -> str | None:
+    """Why ``key = value`` is not a subject factor (None if it is one)."""
+    head, _, part = str(key).partition(".")
+    if head not in SUBJECT_FACTORS:
+        return f"unknown subject factor {key!r} (expected {', '.join(SUBJECT_FACTORS)}, or bone_scale.<bone>, " \
+               "finger_thickness.<finger>)"
+    if part and head in ("global_scale", "palm_width"):
+        return f"subject factor {head} has no parts (got {key!r})"
+    if part and head == "bone_scale" and part not in hand_bones:
+        return f"unknown bone {part!r} in {key!r} (expected one of {', '.join(hand_bones)})"
+    if part and head == "finger_thickness" and part not in FINGERS:
+        return f"unknown finger {part!r} in {key!r} (expected one of {', '.join(FINGERS)})"
+    lo, hi = FACTOR_RANGE
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not lo <= value <= hi:
+        return f"subject factor {key} must be a number between {lo} and {hi}, got {value!r}"
+    return None
+
+
+def fixed_subject(hand: ReferenceHand, subject: ReferenceSubject,
+                  factors: Sequence[tuple[str, float]]) -> ReferenceSubject:
+    """``subject`` with some of its factors set instead of drawn (a controlled study:
+    one factor varied, the others at the template's proportions or at a draw).
+
+    ``factors`` are ``(key, value)`` pairs applied in order: ``global_scale``,
+    ``palm_width``; ``bone_scale`` (every hand bone) or ``bone_scale.<anatomical
+    bone>`` (e.g. ``bone_scale.little_proximal``); ``finger_thickness`` (every digit)
+    or ``finger_thickness.<finger>``.  Values in :data:`FACTOR_RANGE`.
+
+    Raises:
+        InputError: an unknown key or a value out of range (one line).
+    """
+    names = [anatomical_bone_name(n) for n in hand.bone_names]
+    hand_bones = [n for n, raw in zip(names, hand.bone_names) if raw != FOREARM_BONE]
+    g, w = subject.global_scale, subject.palm_width
+    s, t = subject.bone_scale.copy(), subject.finger_thickness.copy()
+    for key, value in factors:
+        why = _factor_error(key, value, hand_bones)
+        if why is not None:
+            raise InputError(why)
+        head, _, part = key.partition(".")
+        v = float(value)
+        if head == "global_scale":
+            g = v
+        elif head == "palm_width":
+            w = v
+        elif head == "bone_scale":
+            for b, n in enumerate(names):
+                if hand.bone_names[b] != FOREARM_BONE and (not part or n == part):
+                    s[b] = v
+        else:
+            t[[FINGERS.index(part)] if part else slice(None)] = v
     return ReferenceSubject(float(g), s, float(w), t)
 
 
@@ -524,6 +590,11 @@ class ReferenceSpec:
             forearm does; False: the hand part alone (open at the wrist plane).
         image_scale: image size factor applied to the preset (focal lengths and principal
             point follow): 0.5 gives QVGA 320x240 from the 640x480 presets.
+        subject_factors: ``(factor, value)`` pairs (or a mapping) that replace the
+            subject's draws (:func:`fixed_subject`): e.g. ``(("bone_scale", 1.0),
+            ("finger_thickness", 1.0), ("global_scale", 1.0), ("palm_width", 1.15))``
+            is the template's proportions with a wide palm.  Recorded in
+            ``gt/params.json`` (``subject.fixed_factors``).
     """
 
     subject_seed: int = 0
@@ -537,10 +608,28 @@ class ReferenceSpec:
     frame_step: int = 8
     forearm: bool = True
     image_scale: float = 1.0
+    subject_factors: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        # From a study's task (JSON: lists of pairs) or a mapping: kept as pairs, hashable.
+        f = self.subject_factors
+        pairs = f.items() if isinstance(f, Mapping) else f
+        try:
+            norm = tuple((str(k), v) for k, v in pairs)
+        except (TypeError, ValueError):
+            raise InputError(f"subject_factors must be pairs of a factor and a number, got {f!r}") from None
+        object.__setattr__(self, "subject_factors", norm)
 
     def validate(self) -> None:
         """Raises :class:`InputError` (one line) for the first bad field."""
         check_sequence_spec(self)
+        if self.subject_factors:
+            hand = load_reference_hand()
+            bones = [anatomical_bone_name(n) for n in hand.bone_names if n != FOREARM_BONE]
+            for k, v in self.subject_factors:
+                why = _factor_error(k, v, bones)
+                if why is not None:
+                    raise InputError(why)
         s = self.image_scale
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.1 <= s <= 2.0:
             raise InputError(f"image_scale must be a number between 0.1 and 2, got {s!r}")
@@ -610,6 +699,8 @@ def simulate_reference_sequence(out: str | Path, spec: ReferenceSpec = Reference
     distance = spec.distance if spec.distance is not None else preset.depth_min_m + 0.3
     hand = load_reference_hand()
     subject = sample_reference_subject(hand, spec.subject_seed)
+    if spec.subject_factors:
+        subject = fixed_subject(hand, subject, spec.subject_factors)
     rest, heads0, tails0 = shape_rest(hand, subject)
     poses = reference_motion(hand, heads0, tails0, spec.frames, spec.motion_seed, distance)
     lengths = bone_lengths_mm(hand, heads0, tails0)
@@ -727,6 +818,7 @@ def simulate_reference_sequence(out: str | Path, spec: ReferenceSpec = Reference
             "finger_thickness": dict(zip(FINGERS, map(float, subject.finger_thickness))),
             "wrist_to_middle_tip_mm": float(hand_mm),  # joints: wrist head to finger3-3 tail
             "distribution": {k: f"U({1 - v:.2f}, {1 + v:.2f})" for k, v in SUBJECT_SPREAD.items()},
+            "fixed_factors": {k: float(v) for k, v in spec.subject_factors},
         },
         # CONTRACT.md: shape.bone_lengths_mm (bone name -> mm) is what any simulator's
         # ground truth may carry; names are anatomical (ahs.model.template.anatomical_name).

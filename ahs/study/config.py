@@ -124,6 +124,10 @@ class SimulateSection:
             stems are the video frame numbers).
         density: limit-surface samples per patch edge of the rendered surface (template
             simulator only; the reference hand is rendered as its own triangles).
+        reference_subject: factors of the reference simulator's subjects set instead of
+            drawn, for every reference sequence of the study (factor -> value, e.g.
+            ``{ palm_width = 1.15, bone_scale = 1.0 }``; ``"bone_scale.little_proximal"``
+            for one bone; :func:`ahs.sensor.reference_sim.fixed_subject`).
     """
 
     subject_seeds: tuple[int, ...] = (0,)
@@ -143,6 +147,7 @@ class SimulateSection:
     distance: float | None = None
     frame_step: int = 8
     density: int = 3
+    reference_subject: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.distance is not None and not 0.1 <= self.distance <= 5.0:
@@ -166,6 +171,9 @@ class SimulateSection:
             raise ValueError(f"simulators: unknown simulator {bad[0]!r} (expected {', '.join(SIMULATORS)})")
         if not self.simulators:
             raise ValueError(f"simulators must not be empty (expected some of {', '.join(SIMULATORS)})")
+        if self.reference_subject and "reference" not in self.simulators:
+            raise ValueError("reference_subject sets the reference simulator's subjects: add \"reference\" to "
+                             "simulators")
         for name in ("simulators", "sensors", "noises", "frame_counts", "hands"):
             values = getattr(self, name)
             if len(set(values)) != len(values):
@@ -224,6 +232,8 @@ class SimulateSection:
                "background": self.background, "distance": self.distance, "frame_step": self.frame_step}
         if cond["simulator"] == "template":
             out["density"] = self.density
+        elif self.reference_subject:
+            out["subject_factors"] = tuple(sorted(self.reference_subject.items()))
         return out
 
 

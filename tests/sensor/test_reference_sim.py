@@ -251,6 +251,12 @@ def test_qvga_from_image_scale():
     ({"image_scale": float("nan")}, "image_scale"),
     ({"distance": 0.2}, "distance"),
     ({"subject_seed": -1}, "subject_seed"),
+    ({"subject_factors": {"palm_width": 2.0}}, "between 0.5 and 1.5"),
+    ({"subject_factors": {"wrist_width": 1.0}}, "unknown subject factor"),
+    ({"subject_factors": {"bone_scale.little_toe": 1.0}}, "unknown bone"),
+    ({"subject_factors": {"finger_thickness.pinky": 1.0}}, "unknown finger"),
+    ({"subject_factors": {"global_scale.x": 1.0}}, "no parts"),
+    ({"subject_factors": {"palm_width": True}}, "palm_width"),
 ])
 def test_bad_specs_are_one_line_errors(fields, needle):
     with pytest.raises(InputError) as exc:
@@ -266,6 +272,10 @@ def test_bad_specs_are_one_line_errors(fields, needle):
     ["--simulator", "reference", "--frames", "0"],
     ["--simulator", "template", "--image-scale", "0.5"],
     ["--simulator", "template", "--distance", "0.6"],
+    ["--simulator", "template", "--subject-factor", "palm_width=1.1"],
+    ["--simulator", "reference", "--subject-factor", "palm_width"],
+    ["--simulator", "reference", "--subject-factor", "palm_width=wide"],
+    ["--simulator", "reference", "--subject-factor", "palm_width=1.6"],
     ["--simulator", "mine"],
 ])
 def test_cli_rejects_bad_options_with_one_line(extra, tmp_path, capsys):
@@ -287,3 +297,39 @@ def test_cli_runs_the_reference_simulator(tmp_path, capsys):
     assert seq.stems == ("000", "003") and seq.intrinsics.width == 160 and seq.intrinsics.handedness == "right"
     assert main(args) == 2  # an earlier sequence: only with --force
     assert main(args + ["--force"]) == 0
+
+
+def test_fixed_factors_replace_the_draw():
+    from ahs.model.template import anatomical_name
+
+    hand, t = rs.load_reference_hand(), _template()
+    drawn = rs.sample_reference_subject(hand, 5)
+    neutral = rs.fixed_subject(hand, drawn, [("global_scale", 1.0), ("bone_scale", 1.0), ("palm_width", 1.0),
+                                             ("finger_thickness", 1.0)])
+    V, heads, tails = rs.shape_rest(hand, neutral)
+    got = rs.bone_lengths_mm(hand, heads, tails)
+    template_mm = {anatomical_name(n): float(np.linalg.norm(t.tails[b] - t.heads[b]) * 1e3)
+                   for b, n in enumerate(t.bone_names)}
+    assert got == pytest.approx(template_mm, abs=1e-4)  # the template's proportions and size (joints to 1e-6 m)
+    np.testing.assert_allclose(V, hand.vertices, atol=1e-12)
+    # One bone, in order after the others: only that bone's length moves, by its factor.
+    one = rs.fixed_subject(hand, neutral, [("bone_scale.little_proximal", 0.9), ("finger_thickness.little", 0.85)])
+    got1 = rs.bone_lengths_mm(hand, *rs.shape_rest(hand, one)[1:])
+    assert got1["little_proximal"] == pytest.approx(0.9 * got["little_proximal"], rel=1e-9)
+    assert {k: v for k, v in got1.items() if k != "little_proximal"} == pytest.approx(
+        {k: v for k, v in template_mm.items() if k != "little_proximal"}, abs=1e-4)
+    assert one.finger_thickness.tolist() == [1.0, 1.0, 1.0, 1.0, 0.85]
+    # The factors not named keep the draw.
+    w_only = rs.fixed_subject(hand, drawn, [("palm_width", 1.15)])
+    assert w_only.palm_width == 1.15 and w_only.global_scale == drawn.global_scale
+    np.testing.assert_array_equal(w_only.bone_scale, drawn.bone_scale)
+
+
+def test_cli_records_the_fixed_factors(tmp_path, capsys):
+    out = tmp_path / "seq"
+    assert main(["simulate", "--out", str(out), "--simulator", "reference", "--frames", "1", "--image-scale",
+                 "0.25", "--subject-seed", "7", "--subject-factor", "palm_width=1.15",
+                 "--subject-factor", "bone_scale=1"]) == 0
+    sub = json.loads((out / "gt" / "params.json").read_text())["subject"]
+    assert sub["palm_width"] == 1.15 and sub["fixed_factors"] == {"palm_width": 1.15, "bone_scale": 1.0}
+    assert set(sub["bone_scale"].values()) == {1.0}

@@ -67,6 +67,12 @@ def test_parent_inheritance_and_overrides(tmp_path):
     ('name = "x"\nkind = "comparison"\n[simulate]\nsubject_seeds = [1, -2]', "subject_seed must be a non-negative"),
     ('name = "x"\nkind = "comparison"\n[simulate]\nsubject_seeds = []', "must not be empty"),
     ('name = "x"\nkind = "comparison"\n[simulate]\ndistance = 0.01', "distance must be between"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nreference_subject = { palm_width = 1.1 }',
+     "add \"reference\" to simulators"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nsimulators = ["reference"]\ndistance = 0.7\n'
+     'reference_subject = { palm_width = 9 }', "palm_width must be a number between"),
+    ('name = "x"\nkind = "comparison"\n[simulate]\nsimulators = ["reference"]\ndistance = 0.7\n'
+     'reference_subject = { "bone_scale.toe" = 1 }', "unknown bone"),
 ])
 def test_bad_experiment_files_name_file_and_key(tmp_path, text, needle):
     p = tmp_path / "x.toml"
@@ -146,3 +152,13 @@ def test_jobs_sets_the_local_worker_count():
             close()
     with pytest.raises(InputError, match="--jobs"):
         make_executor(None, 5, 0)
+
+
+def test_fixed_reference_subjects_reach_every_reference_sequence(tmp_path):
+    p = tmp_path / "x.toml"
+    p.write_text('name = "x"\nkind = "comparison"\n[simulate]\nsimulators = ["template", "reference"]\n'
+                 'distance = 0.7\nreference_subject = { palm_width = 1.15, "bone_scale.little_proximal" = 0.9 }\n')
+    s = load_experiment(p).simulate
+    specs = {c["simulator"]: s.spec(c) for c in s.grid()}
+    assert specs["reference"]["subject_factors"] == (("bone_scale.little_proximal", 0.9), ("palm_width", 1.15))
+    assert "subject_factors" not in specs["template"]
