@@ -377,6 +377,15 @@ def comparison_sections(sec: Section, root: Path, summary: dict[str, Any]) -> No
                 caption="Signed digit-length error (fitted minus true: a digit's three bones summed; palm: the "
                         "metacarpals' mean), mean [95 % interval over subjects]. A bias shared by the subjects "
                         "shows as an interval that excludes 0.")
+    if "proportions_recovered" in keys:
+        s.paragraph("The share of the hand's bone proportions recovered is the slope of each fit's departure from "
+                    "the template's proportions on the true hand's (per bone, both against the template's lengths "
+                    "at the single scale that comes closest to the true ones): 1 means the fitted skeleton has the "
+                    "hand's proportions, 0 the template's, which is what the best-scaled template has; the fit's "
+                    "global-scale error drops out. A fit that gives back only part of each departure has signed "
+                    "digit errors that follow the subjects' draws (their mean departure times one minus the "
+                    "share) besides its own bias: with a few subjects drawn with wide proportions, an interval "
+                    "that excludes 0 may be the draws'.")
     worse = [r["fit"] for r in rows_all if r.get("beats_scaled_template") is False]
     judged = [r for r in rows_all if isinstance(r.get("beats_scaled_template"), bool)]
     if judged:

@@ -145,7 +145,16 @@ def test_personalisation_smoke_fits_held_out_subjects_with_both_simulators(smoke
         assert list(g["digit_signed_mm"]) == ["thumb", "index", "middle", "ring", "little", "palm"]
         for d, m in g["digit_signed_mm"].items():
             assert m["mean"] == pytest.approx(np.mean([r["digit_signed_mm"][d] for r in runs]))
-    assert "Signed digit-length error" in Path(summary["report"]).read_text()
+    html = Path(summary["report"]).read_text()
+    assert "Signed digit-length error" in html
+    # The share of the proportions recovered: every fit has it (the subjects are drawn), the
+    # groups average it, and the report says what it means.
+    assert all(r["proportions_recovered"] is not None for r in summary["runs"])
+    for g in summary["by_method"]:
+        runs = [r for r in summary["runs"] if (r["method"], r["simulator"]) == (g["method"], g["simulator"])]
+        assert g["measures"]["proportions_recovered"]["mean"] == pytest.approx(
+            np.mean([r["proportions_recovered"] for r in runs]))
+    assert "bone proportions recovered" in html and "one minus the share" in html
 
 
 def test_real_split_half_smoke_compares_the_halves_of_every_real_sequence(smoke_root):
