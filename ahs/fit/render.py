@@ -75,7 +75,17 @@ class RenderConfig:
             rendering.
         time_budget_s: wall-clock budget of the LM loop, seconds (inf, the default: none;
             as the correspondence fit's, null in result.json).
-        unknowns: which blocks move: any of "core", "kappa", "theta".
+        unknowns: which blocks move: any of "core", "kappa", "theta".  All three by
+            default: on the training subjects 100-105 (15 frames, 500 points, from the
+            same correspondence fits), the refinement with ``kappa`` fixed gave
+            reference-simulator rest model / bone MAE 0.78 / 1.76 mm and template 0.39 /
+            0.84 mm, against 0.66 / 1.59 and 0.37 / 0.67 mm with it free; holding only
+            the bone scales (``priors.lambda_scale`` 1e4, the global scale at 1000)
+            gave 0.73 / 1.84 and 0.38 / 0.82 mm.  On one reference subject with the
+            template's proportions the free refinement moves the middle, ring and
+            little fingers' knuckles 0.5-1.1 mm towards the wrist (README), but over
+            subjects its bone updates are what recovers their proportions (share 0.57
+            against 0.46 and 0.37).
         mu0: initial LM damping (relative to diag(J^T J)).
         ftol: stop when an accepted step lowers the energy by less than ftol * E.
         coarse_stride: when the energy's stride is finer than this, converge at this
