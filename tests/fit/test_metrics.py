@@ -281,7 +281,9 @@ def test_a_known_scale_is_recovered_by_the_scaled_baseline(tmp_path):
     assert out["rest"]["size_mm"]["true"] > 1.02 * out["rest"]["size_mm"]["model"]
 
 
-def test_a_known_bone_length_change_is_recovered_per_bone_and_digit(tmp_path):
+def _changed_bones():
+    """The template, and the joints of its skeleton with every bone's length changed by
+    its own factor (0.9-1.1)."""
     from ahs.fit.result import template_rest_model
     from ahs.model import kinematics as kin
     from ahs.model.hand import load_hand
@@ -291,9 +293,15 @@ def test_a_known_bone_length_change_is_recovered_per_bone_and_digit(tmp_path):
     kappa = kin.identity_shape(model.n_bones)
     kappa[1:-1] = 1.0 + 0.1 * np.sin(np.arange(model.n_bones))
     heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kappa)
-    fitted = M.bone_lengths_mm(heads.points, tails.points)
+    h0, t0 = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kin.identity_shape(model.n_bones))
+    return tmpl, (heads.points, tails.points), (h0.points, t0.points)
+
+
+def test_a_known_bone_length_change_is_recovered_per_bone_and_digit(tmp_path):
+    tmpl, (heads, tails), _ = _changed_bones()
+    fitted = M.bone_lengths_mm(heads, tails)
     _, _, names, seq = _template_case(tmp_path, tmpl.surface, tmpl.lengths_mm)
-    out = M.gt_metrics([], (heads.points, tails.points), seq, [], bone_names=names, template=tmpl)
+    out = M.gt_metrics([], (heads, tails), seq, [], bone_names=names, template=tmpl)
     expected = fitted - tmpl.lengths_mm
     assert list(out["bones"]["per_bone_mm"].values()) == pytest.approx(expected.tolist(), abs=1e-9)
     index = [i for i, n in enumerate(names) if n.startswith("finger2-")]
@@ -350,21 +358,11 @@ def test_proportions_recovered_known_shares():
 
 
 def test_gt_metrics_report_the_recovered_proportions(tmp_path):
-    from ahs.fit.result import template_rest_model
-    from ahs.model import kinematics as kin
-    from ahs.model.hand import load_hand
-
-    model = load_hand("left")
-    tmpl = template_rest_model(model, level=2)
-    kappa = kin.identity_shape(model.n_bones)
-    kappa[1:-1] = 1.0 + 0.1 * np.sin(np.arange(model.n_bones))
-    heads, tails = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kappa)
-    true = M.bone_lengths_mm(heads.points, tails.points)
-    _, _, names, seq = _template_case(tmp_path, tmpl.surface, true)
-    out = M.gt_metrics([], (heads.points, tails.points), seq, [], bone_names=names, template=tmpl)
+    tmpl, changed, unchanged = _changed_bones()
+    _, _, names, seq = _template_case(tmp_path, tmpl.surface, M.bone_lengths_mm(*changed))
+    out = M.gt_metrics([], changed, seq, [], bone_names=names, template=tmpl)
     assert out["proportions_recovered"] == pytest.approx(1.0, abs=1e-9)
     # The template's own bones (what the best-scaled template gives) recover nothing.
-    h0, t0 = kin.joint_positions(model.skeleton, kin.identity_pose(model.n_bones), kin.identity_shape(model.n_bones))
-    out0 = M.gt_metrics([], (h0.points, t0.points), seq, [], bone_names=names, template=tmpl)
+    out0 = M.gt_metrics([], unchanged, seq, [], bone_names=names, template=tmpl)
     assert out0["proportions_recovered"] == pytest.approx(0.0, abs=1e-9)
     assert out0["bones"]["proportions"]["correlation"] == pytest.approx(0.0, abs=1e-9)
