@@ -151,6 +151,20 @@ scale      W (kappa - 1) (:func:`scale_prior_root`), a Gaussian prior about the
            worse (template-simulator bone MAE 0.40 -> 0.62, 0.58 -> 0.84, 0.64 -> 0.94
            mm; reference rest 0.68 -> 0.96 mm on one), so it is not the default.
            lambda_scale 100 gave no more on the training subjects.
+           Re-measured with this code on the training subjects 100-105 (correspondence
+           fits, 15 frames, 500 points), lambda_scale 1000 -> 200 alone: reference
+           bone MAE 1.70 -> 1.47 mm, rest 0.78 -> 0.72 mm, but the little finger +3.2
+           -> +3.9 mm; template bone MAE 0.84 -> 0.79 mm, rest 0.404 -> 0.443 mm, posed
+           0.76 -> 0.82 mm; at 50 a reference little finger came out 13 mm long and
+           the template bone MAE rose to 1.05-1.17 mm (two and three subjects).  The
+           phalanges are where the data say least: over the reference simulator's
+           subjects a phalanx keeps 12 % (correspondence) to 21 % (``both``) of its
+           drawn departure from the template's proportions (the metacarpals far more;
+           ``metrics.gt.proportions_recovered`` measures it per fit), and neither a
+           wider kernel (``sigma_x`` 0.6: bone MAE 1.88 mm) nor a calibration motion
+           with deeper flexion (finger levels 0.6-0.8 instead of 0.25-0.5; four
+           subjects: bone MAE 1.72 mm, posed surfaces 2.04 mm, the same 12 %) gave
+           them back.
            On the reference simulator a fitted bone keeps about two thirds of its
            departure from the template's proportions: over the 12 held-out ``both``
            fits of the uncertainty study, relative error = -0.68 (s_b - 1), r = -0.82,
