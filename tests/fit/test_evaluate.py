@@ -80,3 +80,20 @@ def test_a_moved_study_finds_its_sequences_and_a_batch_goes_on_past_a_bad_fit(fi
     assert "not a fit folder" in cap.err and cap.err.count("\n") == 1
     assert f"scored {study / 'fits' / 'fit'}" in cap.out
     assert _gt(study / "fits" / "fit")["rest_mean_mm"] == pytest.approx(_gt(fit)["rest_mean_mm"], rel=1e-9)
+
+
+def test_a_refined_fit_rescores_its_final_stage_and_keeps_the_first(fitted, tmp_path):
+    seq, fit = fitted
+    both = tmp_path / "both"
+    run_fit(seq, both, "both", load_fit_config(None, QUICK + ["render.iterations=1"]), quiet=True, start=fit)
+    doc = json.loads((both / "result.json").read_text())
+    stages = doc["metrics"]["stages"]
+    first = stages["correspondence"]["metrics"]["gt"]
+    for where in (doc["metrics"]["gt"], stages["render"]["metrics"]["gt"]):
+        del where["proportions_recovered"]
+    (both / "result.json").write_text(json.dumps(doc))
+    evaluate_fit(both, quiet=True)
+    after = json.loads((both / "result.json").read_text())["metrics"]
+    assert after["gt"]["proportions_recovered"] is not None
+    assert after["stages"]["render"]["metrics"]["gt"] == after["gt"]
+    assert after["stages"]["correspondence"]["metrics"]["gt"] == first  # its parameters are not kept
