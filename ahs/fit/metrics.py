@@ -346,9 +346,9 @@ def proportions_recovered(fitted_mm: npt.ArrayLike, true_mm: npt.ArrayLike,
     dd = float(d @ d)
     if dd <= 1e-12 * float(L @ L):
         return None
-    nh = float(np.linalg.norm(dh))
-    r = float(dh @ d) / (nh * math.sqrt(dd)) if nh > 0 else 0.0
-    return {"share": float(dh @ d) / dd, "correlation": r, "departure_rms_mm": math.sqrt(dd / len(d)), "scale": c}
+    dhd, nh = float(dh @ d), float(np.linalg.norm(dh))
+    r = dhd / (nh * math.sqrt(dd)) if nh > 0 else 0.0
+    return {"share": dhd / dd, "correlation": r, "departure_rms_mm": math.sqrt(dd / len(d)), "scale": c}
 
 
 def bone_lengths_mm(heads: npt.ArrayLike, tails: npt.ArrayLike) -> np.ndarray:

@@ -451,8 +451,8 @@ def sequence_path(fit_dir: str | Path, recorded: Any) -> Path | None:
     here = Path(fit_dir).resolve()
     # An absolute path that is gone (a study folder moved or copied): its last two
     # parts (``sequences/<name>`` in a study) against the fit folder's parents.
-    tail = rec if not rec.is_absolute() else Path(*rec.parts[-2:]) if len(rec.parts) > 2 else None
-    if tail is not None:
+    tail = Path(*rec.parts[-2:]) if rec.is_absolute() else rec
+    if not (rec.is_absolute() and len(rec.parts) <= 2):  # "/name" alone says nowhere to look
         for base in (here, *here.parents):
             if (base / tail).is_dir():
                 return base / tail

@@ -292,10 +292,8 @@ def evaluate_fit(fit_dir: str | Path, seq_path: str | Path | None = None, quiet:
                          f"{list(fit.stems)[:3]}...", src)
     model = load_hand(fit.handedness, fit.config.get("model", {}).get("surface", "loop"))
     progress.say(f"ahs evaluate: scoring {fit_dir} against {src / 'gt'}", quiet)
-    changes, reasons = _evaluate(model, data, seq.path, fit.params, {}, staged="stages" in fit.metrics
-                                 and "render" in (fit.metrics.get("stages") or {}))
-    if not changes:
-        raise InputError("no ground truth (gt/) in this sequence", src)
+    changes, reasons = _evaluate(model, data, seq.path, fit.params, {},
+                                 staged="render" in (fit.metrics.get("stages") or {}))
     update_result(fit_dir, changes, reasons)
     return changes[("metrics", "gt")] or {}
 

@@ -305,6 +305,16 @@ SUBJECT_FACTORS = ("global_scale", "bone_scale", "palm_width", "finger_thickness
 FACTOR_RANGE = (0.5, 1.5)
 
 
+def _check_factors(hand: ReferenceHand, factors: Sequence[tuple[str, float]]) -> None:
+    """Raises :class:`InputError` (one line) for the first pair of ``factors`` that is
+    not a subject factor and value (:func:`fixed_subject`)."""
+    bones = [anatomical_bone_name(n) for n in hand.bone_names if n != FOREARM_BONE]
+    for key, value in factors:
+        why = _factor_error(key, value, bones)
+        if why is not None:
+            raise InputError(why)
+
+
 def _factor_error(key: str, value: Any, hand_bones: Sequence[str]) -> str | None:
     """Why ``key = value`` is not a subject factor (None if it is one)."""
     head, _, part = str(key).partition(".")
@@ -337,14 +347,11 @@ def fixed_subject(hand: ReferenceHand, subject: ReferenceSubject,
     Raises:
         InputError: an unknown key or a value out of range (one line).
     """
+    _check_factors(hand, factors)
     names = [anatomical_bone_name(n) for n in hand.bone_names]
-    hand_bones = [n for n, raw in zip(names, hand.bone_names) if raw != FOREARM_BONE]
     g, w = subject.global_scale, subject.palm_width
     s, t = subject.bone_scale.copy(), subject.finger_thickness.copy()
     for key, value in factors:
-        why = _factor_error(key, value, hand_bones)
-        if why is not None:
-            raise InputError(why)
         head, _, part = key.partition(".")
         v = float(value)
         if head == "global_scale":
@@ -624,12 +631,7 @@ class ReferenceSpec:
         """Raises :class:`InputError` (one line) for the first bad field."""
         check_sequence_spec(self)
         if self.subject_factors:
-            hand = load_reference_hand()
-            bones = [anatomical_bone_name(n) for n in hand.bone_names if n != FOREARM_BONE]
-            for k, v in self.subject_factors:
-                why = _factor_error(k, v, bones)
-                if why is not None:
-                    raise InputError(why)
+            _check_factors(load_reference_hand(), self.subject_factors)
         s = self.image_scale
         if isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0.1 <= s <= 2.0:
             raise InputError(f"image_scale must be a number between 0.1 and 2, got {s!r}")
